@@ -1,0 +1,12 @@
+# Source this to work in the built hirobot workspace: venv, ROS 2 environment, Fast DDS profile.
+_hirobot_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+[ -f "$_hirobot_root/install/setup.bash" ] || { echo "hirobot: not built yet, run scripts/setup" >&2; return 1 2>/dev/null || exit 1; }
+export VIRTUAL_ENV="$_hirobot_root/.venv"
+export PATH="$VIRTUAL_ENV/bin:$PATH"
+export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+# shellcheck disable=SC1091
+source "$_hirobot_root/install/setup.bash"
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$_hirobot_root/src/hirobot_bringup/config/fastdds.xml}"
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+unset _hirobot_root

@@ -1,0 +1,20 @@
+cmake_minimum_required(VERSION 3.8)
+project(hirobot_msgs)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
+find_package(std_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/Command.msg"
+  "msg/ActionChunk.msg"
+  "msg/Utterance.msg"
+  "msg/AudioChunk.msg"
+  "msg/EpisodeStatus.msg"
+  "srv/ResetEpisode.srv"
+  DEPENDENCIES builtin_interfaces std_msgs
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()

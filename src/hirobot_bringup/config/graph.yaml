@@ -1,0 +1,18 @@
+# The nodes `hirobot launch` starts, each in its own process (as `ros2 launch hirobot_bringup
+# hirobot.launch.py` does on a full ROS 2 install). Per node:
+#   package, executable   what `ros2 run <package> <executable>` would run
+#   name                  the node name (its section in the parameter file)
+#   respawn               restart it when it exits (respawn_delay seconds later)
+#   required              when it exits, shut the whole graph down
+#   enabled               false: listed but not started (turn on with --enable NAME)
+parameters: params.yaml   # relative to this file
+nodes:
+  - name: console
+    package: hirobot_bringup
+    executable: console
+    respawn: true
+    respawn_delay: 1.0
+  - name: bag_recorder
+    package: hirobot_bringup
+    executable: bag_recorder
+    enabled: false

@@ -1,0 +1,1 @@
+"""Starts and operates the hirobot graph: launcher, CLI, bag recorder/player, console."""

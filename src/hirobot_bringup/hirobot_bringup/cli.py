@@ -1,0 +1,314 @@
+"""The ``hirobot`` command: talk to the robot, launch the graph, record and replay bags, inspect topics.
+
+Exit codes: 0 success, 1 runtime failure, 2 bad usage or input, 3 nobody listening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_NO_LISTENER = 0, 1, 2, 3
+
+
+def _err(msg: str, code: int) -> int:
+    print(f"hirobot: error: {msg}", file=sys.stderr)
+    return code
+
+
+# --- say / prompt -----------------------------------------------------------------------------------
+def cmd_send(args, topic: str) -> int:
+    import rclpy
+
+    from hirobot_common.ros_util import ros_context
+    from rclpy.duration import Duration
+    from std_msgs.msg import String
+
+    from hirobot_common.text import UserTextError, clean_user_text
+
+    try:
+        text = clean_user_text(" ".join(args.text))
+    except UserTextError as exc:
+        return _err(f"not sent: {exc}", EXIT_USAGE)
+    with ros_context():
+        node = rclpy.create_node("hirobot_cli")
+        pub = node.create_publisher(String, topic, 10)
+        if not args.no_wait:
+            # Publishing before discovery has matched a subscriber loses the message: wait for one.
+            # Wait until every subscriber discovery knows of is matched (the console, the high level, a
+            # recorder...), not just the first one.
+            deadline = time.monotonic() + args.timeout
+            while time.monotonic() < deadline and not (
+                    0 < node.count_subscribers(topic) <= pub.get_subscription_count()):
+                rclpy.spin_once(node, timeout_sec=0.01)
+            if pub.get_subscription_count() == 0:
+                return _err(f"nobody subscribes to {topic} after {args.timeout:g} s (is the graph running? "
+                            "--no-wait publishes anyway)", EXIT_NO_LISTENER)
+        pub.publish(String(data=text))
+        acked = pub.wait_for_all_acked(Duration(seconds=args.timeout)) if not args.no_wait else True
+        n = pub.get_subscription_count()
+        node.destroy_node()
+    if not acked:
+        return _err(f"sent to {topic}, but not every subscriber confirmed it within {args.timeout:g} s", EXIT_FAIL)
+    print(f"sent to {topic} ({n} subscriber{'s' if n != 1 else ''}): {text}")
+    return EXIT_OK
+
+
+# --- launch / run ------------------------------------------------------------------------------------
+def cmd_launch(args) -> int:
+    from .launcher import GraphError, Launcher, load_graph
+
+    try:
+        specs, params_file = load_graph(args.graph)
+        if args.params:
+            params_file = args.params
+        by_name = {s.name: s for s in specs}
+        for name in args.enable + args.disable:
+            if name not in by_name:
+                raise GraphError(f"no node {name!r} in the graph (it has {', '.join(by_name)})")
+        for name in args.enable:
+            by_name[name].enabled = True
+        for name in args.disable:
+            by_name[name].enabled = False
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            node, dot, param = key.partition(".")
+            if not sep or not dot or node not in by_name:
+                raise GraphError(f"--set wants NODE.PARAM=VALUE with a node of the graph, got {item!r}")
+            import yaml
+            by_name[node].parameters[param] = yaml.safe_load(value)
+        launcher = Launcher(specs, params_file)
+    except GraphError as exc:
+        return _err(str(exc), EXIT_USAGE)
+    return launcher.run()
+
+
+def cmd_run(args) -> int:
+    from .launcher import GraphError, executable_path
+
+    try:
+        exe = executable_path(args.package, args.executable)
+    except GraphError as exc:
+        return _err(str(exc), EXIT_USAGE)
+    os.execv(exe, [str(exe), *args.arguments])
+
+
+# --- bag ---------------------------------------------------------------------------------------------
+def cmd_bag_record(args) -> int:
+    import rclpy
+
+    from hirobot_common.ros_util import ros_context
+    from rclpy.executors import ExternalShutdownException
+
+    from .launcher import param_arg
+    from .recorder import BagRecorder, default_bag_name
+
+    ros_args = ["--ros-args", *param_arg("output", args.output or default_bag_name()),
+                *param_arg("compression", args.compression)]
+    if args.topics:
+        ros_args += param_arg("topics", list(args.topics))
+    with ros_context(["hirobot", *ros_args]):
+        try:
+            recorder = BagRecorder()
+        except (ValueError, FileExistsError) as exc:
+            return _err(str(exc), EXIT_USAGE)
+        deadline = time.monotonic() + args.duration if args.duration else None
+        try:
+            while rclpy.ok() and (deadline is None or time.monotonic() < deadline):
+                rclpy.spin_once(recorder, timeout_sec=0.05)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            recorder.close()
+            recorder.destroy_node()
+    return EXIT_OK
+
+
+def cmd_bag_play(args) -> int:
+    import rclpy
+
+    from hirobot_common.ros_util import ros_context
+
+    from hirobot_common.bag import BagError
+
+    from .player import BagPlayer
+
+    with ros_context():
+        try:
+            player = BagPlayer(bag=args.bag, rate=args.rate, loop=args.loop, topics=args.topics,
+                               start_offset=args.start_offset, wait_for_subscribers=args.wait)
+        except (ValueError, BagError) as exc:
+            return _err(str(exc), EXIT_USAGE)
+        try:
+            n = player.play()
+            print(f"played {n} messages from {args.bag}")
+        except KeyboardInterrupt:
+            pass
+        finally:
+            player.destroy_node()
+    return EXIT_OK
+
+
+def cmd_bag_info(args) -> int:
+    from hirobot_common.bag import BagError, BagReader
+
+    try:
+        reader = BagReader(args.bag)
+        topics = reader.topics()
+        start, end = reader.time_range()
+    except BagError as exc:
+        return _err(str(exc), EXIT_USAGE)
+    total = sum(t.count for t in topics.values())
+    size = sum(f.stat().st_size for f in reader.files)
+    print(f"Files:      {', '.join(str(f) for f in reader.files)}")
+    print(f"Bag size:   {size / 1e6:.2f} MB")
+    print(f"Duration:   {(end - start) / 1e9:.3f} s")
+    if total:
+        print(f"Start:      {start / 1e9:.6f}")
+        print(f"End:        {end / 1e9:.6f}")
+    print(f"Messages:   {total}")
+    print("Topics:")
+    for t in sorted(topics.values(), key=lambda t: t.name):
+        print(f"  {t.name:<40} {t.type:<32} {t.count:>8} msgs")
+    if reader.truncated:
+        print(f"WARNING: the bag is truncated ({'; '.join(reader.errors)}). "
+              f"Run 'hirobot bag reindex {args.bag}' to repair it.")
+        return EXIT_FAIL
+    return EXIT_OK
+
+
+def cmd_bag_reindex(args) -> int:
+    from hirobot_common.bag import BagError, reindex
+
+    try:
+        result = reindex(args.bag)
+    except (BagError, OSError) as exc:
+        return _err(str(exc), EXIT_USAGE)
+    note = " (dropped a damaged tail: " + "; ".join(result["errors"]) + ")" if result["truncated"] else ""
+    print(f"reindexed {args.bag}: {result['messages']} messages{note}")
+    return EXIT_OK
+
+
+# --- topics ------------------------------------------------------------------------------------------
+def cmd_topics(args) -> int:
+    import rclpy
+
+    from hirobot_common.ros_util import ros_context
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from hirobot_common.ros_util import message_class
+
+    with ros_context():
+        node = rclpy.create_node("hirobot_topics")
+        end = time.monotonic() + args.discovery
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        stats = {}
+        # best effort matches reliable and best-effort publishers alike
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for name, types in node.get_topic_names_and_types():
+            if not args.all and name in ("/rosout", "/parameter_events"):
+                continue
+            entry = stats[name] = {"type": types[0], "count": 0, "bytes": 0}
+            try:
+                cls = message_class(types[0])
+            except LookupError:
+                entry["type"] += " (unknown type)"
+                continue
+
+            def count(data, entry=entry):
+                entry["count"] += 1
+                entry["bytes"] += len(data)
+            node.create_subscription(cls, name, count, qos, raw=True)
+        start = time.monotonic()
+        while time.monotonic() - start < args.duration:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        elapsed = time.monotonic() - start
+        print(f"{'topic':<40} {'type':<34} {'pubs':>4} {'subs':>4} {'rate Hz':>8} {'kB/s':>9}")
+        for name in sorted(stats):
+            e = stats[name]
+            pubs = node.count_publishers(name)
+            subs = node.count_subscribers(name) - (1 if "unknown" not in e["type"] else 0)
+            print(f"{name:<40} {e['type']:<34} {pubs:>4} {subs:>4} {e['count'] / elapsed:>8.1f} "
+                  f"{e['bytes'] / elapsed / 1e3:>9.1f}")
+        if not stats:
+            print("(no topics: is the graph running, with the same ROS_DOMAIN_ID?)")
+        node.destroy_node()
+    return EXIT_OK
+
+
+# --- parser ------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    from hirobot_common import topics as t
+
+    parser = argparse.ArgumentParser(prog="hirobot", description="Talk to a hirobot robot and operate its ROS 2 graph.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    for name, topic, what in (("say", t.INTERJECTION, "an interjection (mid-task feedback)"),
+                              ("prompt", t.PROMPT, "a new task prompt")):
+        p = sub.add_parser(name, help=f"send {what} on {topic}",
+                           description=f"Send {what} on {topic}. Waits until a subscriber is matched, "
+                                       "so the message is not lost to discovery.")
+        p.add_argument("text", nargs="+", help="what you say; several words are joined by spaces")
+        p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a subscriber (default 5)")
+        p.add_argument("--no-wait", action="store_true", help="publish at once, even with no subscriber")
+        p.set_defaults(func=lambda a, topic=topic: cmd_send(a, topic))
+
+    p = sub.add_parser("launch", help="start the whole graph, each node its own process",
+                       description="Start the graph of config/graph.yaml (or --graph). Ctrl-C stops every node.")
+    p.add_argument("--graph", help="graph YAML file (default: hirobot_bringup's config/graph.yaml)")
+    p.add_argument("--params", help="parameter YAML file for all nodes (default: the graph's)")
+    p.add_argument("--enable", action="append", default=[], metavar="NODE", help="start a node the graph disables")
+    p.add_argument("--disable", action="append", default=[], metavar="NODE", help="do not start this node")
+    p.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE", help="override a parameter")
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("run", help="run one node, like 'ros2 run PACKAGE EXECUTABLE'")
+    p.add_argument("package")
+    p.add_argument("executable")
+    p.add_argument("arguments", nargs=argparse.REMAINDER, help="passed on, e.g. --ros-args -p name:=value")
+    p.set_defaults(func=cmd_run)
+
+    bag = sub.add_parser("bag", help="record, play and inspect rosbag2 MCAP bags").add_subparsers(
+        dest="bag_command", metavar="BAGCOMMAND", required=True)
+    p = bag.add_parser("record", help="record topics into a bag (Ctrl-C to stop)")
+    p.add_argument("topics", nargs="*", help="topics to record (default: all)")
+    p.add_argument("-o", "--output", help="bag folder (default bags/hirobot_<date>-<time>)")
+    p.add_argument("--compression", choices=["none", "zstd", "lz4"], default="none", help="MCAP chunk compression")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default: until Ctrl-C)")
+    p.set_defaults(func=cmd_bag_record)
+    p = bag.add_parser("play", help="republish a bag with its original timing")
+    p.add_argument("bag")
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    p.add_argument("--loop", action="store_true", help="play again and again")
+    p.add_argument("--topics", nargs="+", help="only these topics")
+    p.add_argument("--start-offset", type=float, default=0.0, help="skip the first seconds")
+    p.add_argument("--wait", type=float, default=1.0, help="seconds to wait for subscribers first (default 1)")
+    p.set_defaults(func=cmd_bag_play)
+    p = bag.add_parser("info", help="duration and message counts per topic")
+    p.add_argument("bag")
+    p.set_defaults(func=cmd_bag_info)
+    p = bag.add_parser("reindex", help="repair a bag whose recorder was killed")
+    p.add_argument("bag")
+    p.set_defaults(func=cmd_bag_reindex)
+
+    p = sub.add_parser("topics", help="list live topics with publishers, subscribers and rates")
+    p.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates (default 2)")
+    p.add_argument("--discovery", type=float, default=1.0, help="seconds to discover the graph first (default 1)")
+    p.add_argument("--all", action="store_true", help="include /rosout and /parameter_events")
+    p.set_defaults(func=cmd_topics)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

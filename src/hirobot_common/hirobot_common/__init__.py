@@ -1,0 +1,1 @@
+"""Shared runtime of the hirobot nodes. Importable without a running ROS graph."""

@@ -1,0 +1,1 @@
+"""Speech for hirobot: offline speech-to-text for interjections and text-to-speech for the robot's utterances."""

@@ -8,7 +8,7 @@ export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 source "$_hirobot_root/install/setup.bash"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$_hirobot_root/src/hirobot_bringup/config/fastdds.xml}"
-# one machine by default: discovery and UDP stay on loopback (see config/fastdds_network.xml)
+# one machine by default: discovery stays on this host (set SUBNET for a graph over several machines)
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 unset _hirobot_root

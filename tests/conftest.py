@@ -102,7 +102,7 @@ def peer(*args) -> list[str]:
 
 
 def hirobot(*args) -> list[str]:
-    return [HIROBOT, *args]
+    return [HIROBOT, *map(str, args)]
 
 
 def run_hirobot(*args, timeout: float = 60.0) -> subprocess.CompletedProcess:

@@ -12,13 +12,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import struct
 import sys
 import time
 
 import numpy as np
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message
 
 from hirobot_common.ros_util import message_class, ros_context
 from hirobot_msgs.msg import ActionChunk
@@ -49,8 +50,33 @@ def make_message(kind: str, i: int):
     raise ValueError(kind)
 
 
+def _feed(h, value) -> None:
+    if hasattr(value, "get_fields_and_field_types"):
+        for name, field_type in value.get_fields_and_field_types().items():
+            h.update(name.encode())
+            if field_type == "float":  # a float32 field holds a double until it has been serialized
+                h.update(struct.pack("<f", getattr(value, name)))
+            else:
+                _feed(h, getattr(value, name))
+    elif isinstance(value, (bytes, bytearray, np.ndarray)) or type(value).__name__ == "array":
+        h.update(np.asarray(value).tobytes() if not isinstance(value, (bytes, bytearray)) else bytes(value))
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            _feed(h, item)
+    else:
+        h.update(repr(value).encode())
+
+
 def digest(msg) -> str:
-    return hashlib.sha256(serialize_message(msg)).hexdigest()
+    """A hash of a message's field values. Serialized bytes will not do: CDR alignment padding is
+    not initialized by rclpy, so the same message serializes to different bytes."""
+    h = hashlib.sha256()
+    _feed(h, msg)
+    return h.hexdigest()
+
+
+def digest_cdr(data: bytes, type_name: str) -> str:
+    return digest(deserialize_message(bytes(data), message_class(type_name)))
 
 
 def publish(args) -> int:
@@ -83,6 +109,35 @@ def publish(args) -> int:
     return 0
 
 
+def cdr_string(payload: bytes) -> bytes:
+    """A std_msgs/String in CDR whose bytes are ``payload`` as is (valid UTF-8 or not)."""
+    body = payload + b"\x00"
+    return b"\x00\x01\x00\x00" + len(body).to_bytes(4, "little") + body
+
+
+def publish_raw(args) -> int:
+    """Publish hand-made CDR payloads (possibly malformed) on a std_msgs/String topic."""
+    with ros_context():
+        node = rclpy.create_node("test_raw_publisher")
+        pub = node.create_publisher(String, args.topic, 10)
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        for item in args.payloads:
+            if item.startswith("repeat:"):  # repeat:<count>:<char>
+                _, count, char = item.split(":", 2)
+                data = cdr_string(char.encode() * int(count))
+            elif item.startswith("rawhex:"):  # a whole CDR buffer, not just the string bytes
+                data = bytes.fromhex(item[len("rawhex:"):])
+            else:
+                data = cdr_string(bytes.fromhex(item))
+            pub.publish(data)
+            time.sleep(0.05)
+        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=3))
+        node.destroy_node()
+    return 0
+
+
 def listen(args) -> int:
     with ros_context():
         node = rclpy.create_node("test_listener")
@@ -90,7 +145,9 @@ def listen(args) -> int:
         out = open(args.out, "w", buffering=1)
 
         def on_raw(data: bytes):
-            out.write(json.dumps({"t": time.time_ns(), "sha": hashlib.sha256(data).hexdigest(), "n": len(data)}) + "\n")
+            t = time.time_ns()
+            sha = digest_cdr(data, args.type)
+            out.write(json.dumps({"t": t, "sha": sha, "n": len(data)}) + "\n")
         qos = QoSProfile(depth=1000)
         if args.best_effort:
             qos.reliability = ReliabilityPolicy.BEST_EFFORT
@@ -115,6 +172,11 @@ def main(argv=None) -> int:
     p.add_argument("--wait", type=float, default=10.0)
     p.add_argument("--best-effort-camera", action="store_true")
     p.set_defaults(func=publish)
+    p = sub.add_parser("publish-raw")
+    p.add_argument("--topic", required=True)
+    p.add_argument("--wait", type=float, default=10.0)
+    p.add_argument("payloads", nargs="+", help="hex of the string bytes | repeat:N:c | rawhex:<whole CDR>")
+    p.set_defaults(func=publish_raw)
     p = sub.add_parser("listen")
     p.add_argument("--topic", required=True)
     p.add_argument("--type", required=True)

@@ -20,7 +20,7 @@ from conftest import run_hirobot
 from hirobot_common.bag import BagError, BagReader, BagWriter, reindex
 from hirobot_common.bag.msgdef import full_definition, type_hash
 from hirobot_common.bag.qos import qos_from_dict, qos_to_dict
-from peer import TOPICS, make_message
+from peer import TOPICS, digest, digest_cdr, make_message
 
 KINDS = ["chatter", "camera", "chunk"]
 T0 = 1_700_000_000_000_000_000
@@ -128,8 +128,8 @@ def test_killed_recording_keeps_every_flushed_message_and_reindex_repairs_it(tmp
     result = reindex(bag)
     assert result["messages"] == 50
     with RosbagsReader(bag) as reader:
-        assert [raw for _, _, raw in reader.messages()] == [
-            serialize_message(make_message("chatter", i)) for i in range(50)]
+        assert [digest_cdr(raw, "std_msgs/msg/String") for _, _, raw in reader.messages()] == [
+            digest(make_message("chatter", i)) for i in range(50)]
 
 
 def test_truncated_mid_chunk_recovers_the_complete_chunks(tmp_path):

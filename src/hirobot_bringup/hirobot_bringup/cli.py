@@ -11,6 +11,7 @@ import sys
 import time
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_NO_LISTENER = 0, 1, 2, 3
+SETTLE_S = 0.3  # how long the set of matched subscribers must stay the same before `say` sends
 
 
 def _err(msg: str, code: int) -> int:
@@ -37,22 +38,29 @@ def cmd_send(args, topic: str) -> int:
         pub = node.create_publisher(String, topic, 10)
         if not args.no_wait:
             # Publishing before discovery has matched a subscriber loses the message: wait for one.
-            # Wait until every subscriber discovery knows of is matched (the console, the high level, a
-            # recorder...), not just the first one.
+            # Discovery finds subscribers one by one: wait until every subscriber known is matched and no
+            # new one has turned up for a moment, so the message reaches the console, the high level
+            # and a recorder alike, not just whichever matched first.
             deadline = time.monotonic() + args.timeout
-            while time.monotonic() < deadline and not (
-                    0 < node.count_subscribers(topic) <= pub.get_subscription_count()):
+            settled_since, last_count = None, -1
+            while time.monotonic() < deadline:
                 rclpy.spin_once(node, timeout_sec=0.01)
-            if pub.get_subscription_count() == 0:
-                return _err(f"nobody subscribes to {topic} after {args.timeout:g} s (is the graph running? "
-                            "--no-wait publishes anyway)", EXIT_NO_LISTENER)
+                matched, known = pub.get_subscription_count(), node.count_subscribers(topic)
+                if matched < max(1, args.expect) or matched < known or matched != last_count:
+                    settled_since, last_count = time.monotonic(), matched
+                elif time.monotonic() - settled_since >= SETTLE_S:
+                    break
+            if pub.get_subscription_count() < max(1, args.expect):
+                return _err(f"{pub.get_subscription_count()} subscriber(s) on {topic} after {args.timeout:g} s, "
+                            f"expected {max(1, args.expect)} (is the graph running? --no-wait publishes anyway)",
+                            EXIT_NO_LISTENER)
         pub.publish(String(data=text))
         acked = pub.wait_for_all_acked(Duration(seconds=args.timeout)) if not args.no_wait else True
-        n = pub.get_subscription_count()
+        listeners = sorted(i.node_name for i in node.get_subscriptions_info_by_topic(topic))
         node.destroy_node()
     if not acked:
         return _err(f"sent to {topic}, but not every subscriber confirmed it within {args.timeout:g} s", EXIT_FAIL)
-    print(f"sent to {topic} ({n} subscriber{'s' if n != 1 else ''}): {text}")
+    print(f"sent to {topic} (heard by {', '.join(listeners) or 'nobody'}): {text}")
     return EXIT_OK
 
 
@@ -106,7 +114,7 @@ def cmd_bag_record(args) -> int:
     from .recorder import BagRecorder, default_bag_name
 
     ros_args = ["--ros-args", *param_arg("output", args.output or default_bag_name()),
-                *param_arg("compression", args.compression)]
+                *param_arg("compression", args.compression), *param_arg("flush_period", args.flush_period)]
     if args.topics:
         ros_args += param_arg("topics", list(args.topics))
     with ros_context(["hirobot", *ros_args]):
@@ -253,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
                                        "so the message is not lost to discovery.")
         p.add_argument("text", nargs="+", help="what you say; several words are joined by spaces")
         p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a subscriber (default 5)")
+        p.add_argument("--expect", type=int, default=1, metavar="N",
+                       help="wait for at least N subscribers (default 1); discovery can take a second or two")
         p.add_argument("--no-wait", action="store_true", help="publish at once, even with no subscriber")
         p.set_defaults(func=lambda a, topic=topic: cmd_send(a, topic))
 
@@ -278,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="bag folder (default bags/hirobot_<date>-<time>)")
     p.add_argument("--compression", choices=["none", "zstd", "lz4"], default="none", help="MCAP chunk compression")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--flush-period", type=float, default=0.5,
+                   help="seconds between writes to disk: the most a killed recorder loses (default 0.5)")
     p.set_defaults(func=cmd_bag_record)
     p = bag.add_parser("play", help="republish a bag with its original timing")
     p.add_argument("bag")

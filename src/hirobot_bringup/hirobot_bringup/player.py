@@ -16,11 +16,10 @@ import time
 import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 
 from hirobot_common.bag import BagError, BagReader
 from hirobot_common.bag.qos import qos_from_dict
-from hirobot_common.ros_util import message_class, ros_context
+from hirobot_common.ros_util import declare_string_list, message_class, ros_context
 
 
 class BagPlayer(Node):
@@ -29,7 +28,7 @@ class BagPlayer(Node):
         self.declare_parameter("bag", overrides.get("bag", ""))
         self.declare_parameter("rate", float(overrides.get("rate", 1.0)))
         self.declare_parameter("loop", bool(overrides.get("loop", False)))
-        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
+        topics = overrides.get("topics") or declare_string_list(self, "topics")
         self.declare_parameter("start_offset", float(overrides.get("start_offset", 0.0)))
         self.declare_parameter("wait_for_subscribers", float(overrides.get("wait_for_subscribers", 1.0)))
         p = self.get_parameter
@@ -39,7 +38,6 @@ class BagPlayer(Node):
         self.loop = bool(p("loop").value)
         self.start_offset = float(p("start_offset").value)
         self.wait = float(p("wait_for_subscribers").value)
-        topics = overrides.get("topics") or p("topics").value or []
         if not p("bag").value:
             raise ValueError("no bag given: set the 'bag' parameter")
         self.reader = BagReader(p("bag").value)

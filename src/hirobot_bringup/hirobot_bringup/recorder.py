@@ -17,11 +17,10 @@ import pathlib
 import rclpy.logging
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.parameter import Parameter
 
 from hirobot_common.bag import BagWriter
 from hirobot_common.bag.qos import qos_to_dict, recording_qos
-from hirobot_common.ros_util import message_class, spin_node
+from hirobot_common.ros_util import declare_string_list, message_class, spin_node
 
 
 def default_bag_name() -> str:
@@ -32,13 +31,12 @@ class BagRecorder(Node):
     def __init__(self):
         super().__init__("bag_recorder")
         self.declare_parameter("output", "")
-        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
         self.declare_parameter("exclude", ["/rosout", "/parameter_events"])
         self.declare_parameter("compression", "none")
         self.declare_parameter("flush_period", 0.5)
         self.declare_parameter("discovery_period", 0.25)
         p = self.get_parameter
-        self.wanted = {t for t in p("topics").value or [] if t}
+        self.wanted = set(declare_string_list(self, "topics"))
         self.exclude = {t for t in p("exclude").value if t}
         out = p("output").value or default_bag_name()
         self.writer = BagWriter(pathlib.Path(out), compression=p("compression").value,

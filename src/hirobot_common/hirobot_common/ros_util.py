@@ -42,6 +42,19 @@ def type_name_of(msg_class: Type) -> str:
     return f"{module[0]}/{module[1]}/{msg_class.__name__}"
 
 
+def declare_string_list(node: Node, name: str) -> list[str]:
+    """Declare a string-array parameter that may be left unset (YAML cannot type an empty list) and
+    return its value, [] when unset."""
+    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.parameter import Parameter
+
+    node.declare_parameter(name, Parameter.Type.STRING_ARRAY)
+    try:
+        return [v for v in node.get_parameter(name).value or [] if v]
+    except ParameterUninitializedException:
+        return []
+
+
 class _Throttle:
     """Lets one log line through per ``period`` seconds so a flood of bad input cannot flood the log."""
 

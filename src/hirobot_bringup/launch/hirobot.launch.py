@@ -9,7 +9,7 @@ import os
 import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -31,6 +31,7 @@ def nodes_from_graph(context):
             arguments=[str(a) for a in spec.get("arguments", [])],
             parameters=[params, spec.get("parameters", {})],
             respawn=spec.get("respawn", False), respawn_delay=spec.get("respawn_delay", 1.0),
+            on_exit=Shutdown() if spec.get("required", False) else None,
         ))
     return actions
 

@@ -4,11 +4,14 @@ _hirobot_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export VIRTUAL_ENV="$_hirobot_root/.venv"
 export PATH="$VIRTUAL_ENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+# colcon's setup scripts read unset variables: relax `set -u` while sourcing them, if a caller set it
+case $- in *u*) _hirobot_nounset=1; set +u ;; *) _hirobot_nounset= ;; esac
 # shellcheck disable=SC1091
 source "$_hirobot_root/install/setup.bash"
+[ -n "$_hirobot_nounset" ] && set -u
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$_hirobot_root/src/hirobot_bringup/config/fastdds.xml}"
 # one machine by default: discovery stays on this host (set SUBNET for a graph over several machines)
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-unset _hirobot_root
+unset _hirobot_root _hirobot_nounset

@@ -1,0 +1,251 @@
+"""Hand-written MJCF for the three domains, generated from a seeded layout.
+
+Robots are kinematic shells (no collisions, gravity-compensated, position actuators): objects collide
+with the table, containers and each other, and are grasped by attachment (see world.py). That keeps
+the scripted expert reliable and the physics cheap, and leaves the hard part, choosing and reaching
+the right object, to the policies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .catalog import CATALOG, COLORS, ObjectKind, kinds
+
+DOMAINS = ("table_bussing", "sandwich", "grocery")
+IMAGE_SIZE = 224
+ARM_JOINTS = 6
+
+
+@dataclass
+class ObjectSpec:
+    id: str              # body name, e.g. "obj3"
+    kind: str            # catalog name
+    color: str
+    pos: tuple           # initial position (x, y, z)
+    yaw: float = 0.0
+
+    @property
+    def kind_info(self) -> ObjectKind:
+        return CATALOG[self.kind]
+
+    @property
+    def label(self) -> str:
+        return f"{self.color} {self.kind}"
+
+
+@dataclass
+class ContainerSpec:
+    id: str              # body name
+    label: str           # "bussing box", "trash bin", "basket", "cutting board", "table"
+    pos: tuple           # center of the floor, world frame (or base frame for the basket)
+    half: tuple          # inner half extents (x, y) and wall height
+    color: str
+    free: bool = False   # a free body (the basket), not part of the static world
+
+
+@dataclass
+class Layout:
+    domain: str
+    seed: int
+    arms: list           # arm prefixes, e.g. ["left_", "right_"]
+    cameras: list        # camera names
+    objects: list = field(default_factory=list)
+    containers: list = field(default_factory=list)
+    mobile: bool = False
+
+    def object(self, obj_id: str) -> ObjectSpec:
+        return next(o for o in self.objects if o.id == obj_id)
+
+    def container(self, cid: str) -> ContainerSpec:
+        return next(c for c in self.containers if c.id == cid)
+
+
+# --- layouts ------------------------------------------------------------------------------------
+def _place(rng, n, xlim, ylim, min_dist, taken=()):
+    points = list(taken)
+    out = []
+    for _ in range(n):
+        for _ in range(500):
+            p = (rng.uniform(*xlim), rng.uniform(*ylim))
+            if all(np.hypot(p[0] - q[0], p[1] - q[1]) >= min_dist for q in points):
+                points.append(p)
+                out.append(p)
+                break
+        else:
+            raise RuntimeError("could not place objects without overlap; widen the area")
+    return out
+
+
+def sample_layout(domain: str, seed: int) -> Layout:
+    """A randomized scene: which objects, their colors and poses. Same (domain, seed), same scene."""
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
+    rng = np.random.default_rng([DOMAINS.index(domain), seed])
+    if domain == "table_bussing":
+        lay = Layout(domain, seed, arms=[""], cameras=["shoulder", "wrist"])
+        lay.containers = [ContainerSpec("bussing_box", "bussing box", (0.18, 0.42, 0.0), (0.1, 0.08, 0.07), "blue"),
+                          ContainerSpec("trash_bin", "trash bin", (0.18, -0.42, 0.0), (0.08, 0.08, 0.1), "black")]
+        n_trash, n_dish = rng.integers(1, 4), rng.integers(1, 4)
+        chosen = list(rng.choice(kinds(domain, "trash"), n_trash, replace=False)) + \
+            list(rng.choice(kinds(domain, "dish") + kinds(domain, "utensil"), n_dish, replace=False))
+        spots = _place(rng, len(chosen), (0.3, 0.55), (-0.25, 0.25), 0.11)
+    elif domain == "sandwich":
+        lay = Layout(domain, seed, arms=["left_", "right_"], cameras=["base", "left_wrist", "right_wrist"])
+        lay.containers = [ContainerSpec("cutting_board", "cutting board", (0.42, 0.0, 0.0), (0.06, 0.06, 0.01), "brown")]
+        ingredients = list(rng.choice(kinds(domain, "ingredient"), rng.integers(4, 7), replace=False))
+        chosen = [CATALOG["bread"], CATALOG["bread"]] + ingredients
+        left = _place(rng, (len(chosen) + 1) // 2, (0.28, 0.52), (0.14, 0.36), 0.11)
+        right = _place(rng, len(chosen) // 2, (0.28, 0.52), (-0.36, -0.14), 0.11)
+        spots = [p for pair in zip(left, right) for p in pair] + left[len(right):]
+    else:
+        lay = Layout(domain, seed, arms=["left_", "right_"], cameras=["base", "left_wrist", "right_wrist"], mobile=True)
+        # the shelf is 1.2 m ahead of the start, the checkout table 0.9 m behind; the basket rides on the base
+        lay.containers = [ContainerSpec("basket", "basket", (0.12, 0.0, 0.12), (0.08, 0.1, 0.06), "orange", free=True),
+                          ContainerSpec("table", "table", (-0.95, 0.0, 0.0), (0.25, 0.3, 0.0), "beige")]
+        n = rng.integers(4, 7)
+        chosen = list(rng.choice(kinds(domain), n, replace=False))
+        ys = np.linspace(-0.3, 0.3, n) + rng.uniform(-0.015, 0.015, n)
+        spots = [(1.24 + rng.uniform(-0.02, 0.02), y) for y in rng.permutation(ys)]
+    colors = [str(rng.choice(k.colors)) for k in chosen]
+    for i, (k, c, p) in enumerate(zip(chosen, colors, spots)):
+        z = (0.3 if domain == "grocery" else 0.0) + k.half_height + 0.001
+        yaw = float(rng.uniform(-0.6, 0.6)) if k.shape == "box" else 0.0
+        lay.objects.append(ObjectSpec(f"obj{i}", k.name, c, (float(p[0]), float(p[1]), z), yaw))
+    return lay
+
+
+# --- MJCF -----------------------------------------------------------------------------------------
+def _rgba(color: str, alpha: float = 1.0) -> str:
+    r, g, b = COLORS[color]
+    return f"{r} {g} {b} {alpha}"
+
+
+ROBOT = 'contype="0" conaffinity="0"'
+
+
+def arm_xml(prefix: str, pos, yaw: float = 0.0, wrist_camera: str | None = None) -> str:
+    """A 6-DoF arm (yaw, 3 pitch joints, roll, hand rotation) with a parallel gripper; reach ~0.7 m."""
+    cam = (f'<camera name="{wrist_camera}" pos="0 -0.06 0.0" xyaxes="-1 0 0 0 -0.6 0.8" fovy="75"/>'
+           if wrist_camera else "")
+    return f"""
+    <body name="{prefix}base" pos="{pos[0]} {pos[1]} {pos[2]}" euler="0 0 {yaw}" gravcomp="1">
+      <geom type="cylinder" size="0.06 0.05" pos="0 0 0.05" rgba="0.25 0.25 0.3 1" {ROBOT}/>
+      <body name="{prefix}link1" pos="0 0 0.1" gravcomp="1">
+        <joint name="{prefix}j1" axis="0 0 1" range="-3.1 3.1" damping="2"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.08" size="0.04" rgba="0.8 0.8 0.82 1" {ROBOT}/>
+        <body name="{prefix}link2" pos="0 0 0.08" gravcomp="1">
+          <joint name="{prefix}j2" axis="0 1 0" range="-2.2 1.6" damping="2"/>
+          <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.035" rgba="0.8 0.8 0.82 1" {ROBOT}/>
+          <body name="{prefix}link3" pos="0.3 0 0" gravcomp="1">
+            <joint name="{prefix}j3" axis="0 1 0" range="-2.7 2.7" damping="2"/>
+            <geom type="capsule" fromto="0 0 0 0.27 0 0" size="0.03" rgba="0.8 0.8 0.82 1" {ROBOT}/>
+            <body name="{prefix}link4" pos="0.27 0 0" gravcomp="1">
+              <joint name="{prefix}j4" axis="0 1 0" range="-2.7 2.7" damping="1"/>
+              <geom type="capsule" fromto="0 0 0 0.05 0 0" size="0.025" rgba="0.3 0.3 0.35 1" {ROBOT}/>
+              <body name="{prefix}link5" pos="0.05 0 0" gravcomp="1">
+                <joint name="{prefix}j5" axis="1 0 0" range="-3.1 3.1" damping="1"/>
+                <geom type="cylinder" fromto="0 0 0 0.03 0 0" size="0.022" rgba="0.3 0.3 0.35 1" {ROBOT}/>
+                <body name="{prefix}hand" pos="0.03 0 0" euler="0 90 0" gravcomp="1">
+                  <joint name="{prefix}j6" axis="0 0 1" range="-3.1 3.1" damping="1"/>
+                  <geom type="box" size="0.02 0.05 0.015" rgba="0.2 0.2 0.25 1" {ROBOT}/>
+                  <site name="{prefix}grip" pos="0 0 0.075" size="0.008" rgba="1 0 0 0"/>
+                  {cam}
+                  <body name="{prefix}finger_l" pos="0 0.005 0.05" gravcomp="1">
+                    <joint name="{prefix}finger_l" type="slide" axis="0 1 0" range="0 0.04" damping="1"/>
+                    <geom type="box" size="0.008 0.005 0.03" pos="0 0 0" rgba="0.15 0.15 0.15 1" {ROBOT}/>
+                  </body>
+                  <body name="{prefix}finger_r" pos="0 -0.005 0.05" gravcomp="1">
+                    <joint name="{prefix}finger_r" type="slide" axis="0 -1 0" range="0 0.04" damping="1"/>
+                    <geom type="box" size="0.008 0.005 0.03" pos="0 0 0" rgba="0.15 0.15 0.15 1" {ROBOT}/>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>"""
+
+
+def arm_actuators(prefix: str) -> str:
+    joints = "".join(f'<position name="{prefix}a{i}" joint="{prefix}j{i}" kp="400" kv="30" ctrlrange="-3.1 3.1"/>'
+                     for i in range(1, ARM_JOINTS + 1))
+    return joints + f'<position name="{prefix}gripper" joint="{prefix}finger_l" kp="200" kv="5" ctrlrange="0 0.04"/>'
+
+
+def _container_xml(c: ContainerSpec) -> str:
+    hx, hy, hz = c.half
+    t = 0.006
+    if hz <= 0.01:  # a flat board or a table top
+        return (f'<body name="{c.id}" pos="{c.pos[0]} {c.pos[1]} {c.pos[2]}">'
+                f'<geom type="box" size="{hx} {hy} {max(hz, 0.005)}" pos="0 0 {max(hz, 0.005) - 0.005}" rgba="{_rgba(c.color)}"/></body>')
+    walls = [(0, 0, t / 2, hx + t, hy + t, t / 2), (hx + t / 2, 0, hz / 2, t / 2, hy + t, hz / 2),
+             (-hx - t / 2, 0, hz / 2, t / 2, hy + t, hz / 2), (0, hy + t / 2, hz / 2, hx, t / 2, hz / 2),
+             (0, -hy - t / 2, hz / 2, hx, t / 2, hz / 2)]
+    geoms = "".join(f'<geom type="box" pos="{x} {y} {z}" size="{a} {b} {h}" rgba="{_rgba(c.color)}" mass="0.2"/>'
+                    for x, y, z, a, b, h in walls)
+    joint = "<freejoint/>" if c.free else ""
+    return f'<body name="{c.id}" pos="{c.pos[0]} {c.pos[1]} {c.pos[2]}">{joint}{geoms}</body>'
+
+
+def _object_xml(o: ObjectSpec) -> str:
+    k = o.kind_info
+    size = " ".join(str(s) for s in k.size)
+    return (f'<body name="{o.id}" pos="{o.pos[0]} {o.pos[1]} {o.pos[2]}" euler="0 0 {o.yaw}"><freejoint/>'
+            f'<geom type="{k.shape}" size="{size}" rgba="{_rgba(o.color)}" mass="0.05" friction="1 0.01 0.001" '
+            f'condim="4"/></body>')
+
+
+def scene_xml(lay: Layout) -> str:
+    objects = "".join(_object_xml(o) for o in lay.objects)
+    static = "".join(_container_xml(c) for c in lay.containers if not c.free)
+    free = "".join(_container_xml(c) for c in lay.containers if c.free)
+    if lay.domain == "table_bussing":
+        robot = arm_xml("", (0, 0, 0), wrist_camera="wrist")
+        actuators = arm_actuators("")
+        cameras = '<camera name="shoulder" pos="-0.35 0.0 0.75" xyaxes="0 -1 0 0.75 0 0.66" fovy="70"/>'
+        extra = ""
+    elif lay.domain == "sandwich":
+        robot = arm_xml("left_", (0, 0.25, 0), wrist_camera="left_wrist") + arm_xml("right_", (0, -0.25, 0), wrist_camera="right_wrist")
+        actuators = arm_actuators("left_") + arm_actuators("right_")
+        cameras = '<camera name="base" pos="-0.2 0.0 0.8" xyaxes="0 -1 0 0.8 0 0.6" fovy="70"/>'
+        extra = ""
+    else:
+        arms = arm_xml("left_", (0.0, 0.22, 0.2), wrist_camera="left_wrist") + arm_xml("right_", (0.0, -0.22, 0.2), wrist_camera="right_wrist")
+        robot = f"""
+    <body name="mobile_base" pos="0 0 0" gravcomp="1">
+      <joint name="base_x" type="slide" axis="1 0 0" damping="0"/>
+      <joint name="base_y" type="slide" axis="0 1 0" damping="0"/>
+      <joint name="base_yaw" type="hinge" axis="0 0 1" damping="0"/>
+      <geom type="box" size="0.25 0.3 0.1" pos="0 0 0.1" rgba="0.3 0.3 0.35 1" {ROBOT}/>
+      <camera name="base" pos="-0.25 0 0.9" xyaxes="0 -1 0 0.75 0 0.66" fovy="75"/>
+      {arms}
+    </body>"""
+        actuators = arm_actuators("left_") + arm_actuators("right_")
+        cameras = ""
+        extra = ('<body name="shelf" pos="1.3 0 0">'
+                 '<geom type="box" size="0.12 0.4 0.01" pos="0 0 0.29" rgba="0.6 0.45 0.3 1"/>'
+                 '<geom type="box" size="0.02 0.4 0.4" pos="0.14 0 0.4" rgba="0.6 0.45 0.3 1"/>'
+                 '<geom type="box" size="0.12 0.02 0.15" pos="0 0.4 0.15" rgba="0.6 0.45 0.3 1"/>'
+                 '<geom type="box" size="0.12 0.02 0.15" pos="0 -0.4 0.15" rgba="0.6 0.45 0.3 1"/></body>'
+                 '<body name="table_legs" pos="-0.95 0 0"><geom type="box" size="0.25 0.3 0.15" pos="0 0 0.15" rgba="0.75 0.65 0.5 1"/></body>')
+    equalities = "".join(f'<joint joint1="{p}finger_r" joint2="{p}finger_l"/>' for p in lay.arms)
+    table_top = 0.3 if lay.domain == "grocery" else 0.0
+    if lay.domain == "grocery":
+        static = static.replace('pos="-0.95 0.0 0.0"', f'pos="-0.95 0.0 {table_top}"')
+    return f"""<mujoco model="hirobot_{lay.domain}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.002" integrator="implicitfast"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{IMAGE_SIZE}" offheight="{IMAGE_SIZE}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/></visual>
+  <worldbody>
+    <light pos="0.3 0 2.5" dir="0 0 -1" diffuse="0.5 0.5 0.5"/>
+    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.82 0.8 0.76 1"/>
+    {cameras}{robot}{static}{extra}{free}{objects}
+  </worldbody>
+  <equality>{equalities}</equality>
+  <actuator>{actuators}</actuator>
+</mujoco>"""

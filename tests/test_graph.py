@@ -178,7 +178,7 @@ def test_play_reproduces_original_timing(spawn, tmp_path):
     assert [g["sha"] for g in got] == [digest(make_message("chatter", i)) for i in range(len(GAPS_MS))]
     errors_ms = [abs((g["t"] - got[0]["t"]) - (t - times[0])) / 1e6 for g, t in zip(got, times)]
     print(f"playback timing error: median {statistics.median(errors_ms):.2f} ms, max {max(errors_ms):.2f} ms")
-    assert max(errors_ms) < 10.0, errors_ms
+    assert statistics.median(errors_ms) < 3.0 and max(errors_ms) < 10.0, errors_ms
 
 
 def test_play_rate_topic_filter_and_start_offset(spawn, tmp_path):
@@ -208,7 +208,7 @@ def test_play_rejects_bad_bags_and_unknown_topics(tmp_path):
 # --- topics ---------------------------------------------------------------------------------------
 def test_topics_lists_live_topics_with_rates(spawn):
     spawn(peer("publish", "--topics", "chatter", "--count", "400", "--rate", "20", "--subscribers", "0")).wait_for("READY")
-    result = run_hirobot("topics", "--duration", "2")
+    result = run_hirobot("topics", "--discovery", "3", "--duration", "2")
     assert result.returncode == 0, result.stderr
     row = next(line for line in result.stdout.splitlines() if line.startswith("/test/chatter"))
     rate = float(row.split()[4])
@@ -249,7 +249,7 @@ def test_launcher_reports_crashes_respawns_and_stops_cleanly(spawn, tmp_path):
     launch.wait_for(r"restarting console in 0.5 s")
     wait_until(lambda: len(started_pids(launch.text())["console"]) == 2, what="console restarted")
     launch.wait_for(r"(?s)restarting console.*\[console\] .*listening")
-    assert run_hirobot("say", "are you still there").returncode == 0
+    assert run_hirobot("say", "--expect", "2", "are you still there").returncode == 0  # console + recorder
     launch.wait_for(r"\[console\] .*USER \(interjection\): are you still there")
 
     launch.signal(signal.SIGINT)  # what Ctrl-C in a terminal sends

@@ -22,6 +22,9 @@ from hirobot_common.bag.qos import qos_from_dict
 from hirobot_common.ros_util import declare_string_list, message_class, ros_context
 
 
+SPIN_S = 0.002  # the last 2 ms before a message is due are busy-waited
+
+
 class BagPlayer(Node):
     def __init__(self, **overrides):
         super().__init__("bag_player")
@@ -82,8 +85,10 @@ class BagPlayer(Node):
                 t0, origin_ns = time.perf_counter(), msg.log_time_ns
             due = t0 + (msg.log_time_ns - origin_ns) / 1e9 / self.rate
             delay = due - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            if delay > SPIN_S:
+                time.sleep(delay - SPIN_S)  # sleep most of the way; sleep alone overshoots under load
+            while time.perf_counter() < due:
+                pass
             self.publishers_by_topic[msg.topic].publish(msg.data)
             published += 1
         return published

@@ -62,6 +62,9 @@ class Layout:
     def container(self, cid: str) -> ContainerSpec:
         return next(c for c in self.containers if c.id == cid)
 
+    def containers_ids(self) -> set[str]:
+        return {c.id for c in self.containers}
+
 
 # --- layouts ------------------------------------------------------------------------------------
 def _place(rng, n, xlim, ylim, min_dist, taken=()):
@@ -103,8 +106,8 @@ def sample_layout(domain: str, seed: int) -> Layout:
     else:
         lay = Layout(domain, seed, arms=["left_", "right_"], cameras=["base", "left_wrist", "right_wrist"], mobile=True)
         # the shelf is 1.2 m ahead of the start, the checkout table 0.9 m behind; the basket rides on the base
-        lay.containers = [ContainerSpec("basket", "basket", (0.12, 0.0, 0.12), (0.08, 0.1, 0.06), "orange", free=True),
-                          ContainerSpec("table", "table", (-0.95, 0.0, 0.0), (0.25, 0.3, 0.0), "beige")]
+        lay.containers = [ContainerSpec("basket", "basket", (0.33, 0.0, 0.201), (0.1, 0.13, 0.07), "orange", free=True),
+                          ContainerSpec("table", "table", (-0.95, 0.0, 0.3), (0.25, 0.3, 0.0), "beige")]
         n = rng.integers(4, 7)
         chosen = list(rng.choice(kinds(domain), n, replace=False))
         ys = np.linspace(-0.3, 0.3, n) + rng.uniform(-0.015, 0.015, n)
@@ -231,11 +234,8 @@ def scene_xml(lay: Layout) -> str:
                  '<geom type="box" size="0.02 0.4 0.4" pos="0.14 0 0.4" rgba="0.6 0.45 0.3 1"/>'
                  '<geom type="box" size="0.12 0.02 0.15" pos="0 0.4 0.15" rgba="0.6 0.45 0.3 1"/>'
                  '<geom type="box" size="0.12 0.02 0.15" pos="0 -0.4 0.15" rgba="0.6 0.45 0.3 1"/></body>'
-                 '<body name="table_legs" pos="-0.95 0 0"><geom type="box" size="0.25 0.3 0.15" pos="0 0 0.15" rgba="0.75 0.65 0.5 1"/></body>')
+                 '<body name="table_legs" pos="-0.95 0 0"><geom type="box" size="0.24 0.29 0.145" pos="0 0 0.145" rgba="0.75 0.65 0.5 1"/></body>')
     equalities = "".join(f'<joint joint1="{p}finger_r" joint2="{p}finger_l"/>' for p in lay.arms)
-    table_top = 0.3 if lay.domain == "grocery" else 0.0
-    if lay.domain == "grocery":
-        static = static.replace('pos="-0.95 0.0 0.0"', f'pos="-0.95 0.0 {table_top}"')
     return f"""<mujoco model="hirobot_{lay.domain}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast"/>

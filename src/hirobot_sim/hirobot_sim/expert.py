@@ -1,0 +1,349 @@
+"""The scripted expert: inverse kinematics on the grip sites, atomic skills, and whole-task plans.
+
+It uses privileged state (true object poses) and writes joint-target actions at 50 Hz, each step
+labelled with the atomic skill it belongs to: the skill-segmented demonstrations the policies learn
+from, and the oracle high level ("expert human") of the evaluation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .scene import ARM_JOINTS
+from .tasks import TaskSpec
+from .world import CONTROL_HZ, World
+
+DOWN = np.array([0.0, 0.0, -1.0])
+HOVER = 0.12          # height above an object before descending
+HOME_OFFSET = np.array([0.28, 0.0, 0.32])   # home grip position in the arm base frame
+
+
+class IKError(RuntimeError):
+    pass
+
+
+def solve_ik(world: World, arm: int, target: np.ndarray, yaw: float | None = None,
+             seed: np.ndarray | None = None, iters: int = 200) -> np.ndarray:
+    """Joint angles that put arm ``arm``'s grip site at ``target`` pointing down (hand x along ``yaw``).
+
+    Damped least squares on a scratch copy of the state, so the simulation is not touched.
+    """
+    m = world.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = world.data.qpos
+    adr = world.arm_qpos[arm]
+    dofs = np.array([m.jnt_dofadr[m.joint(f"{world.arms[arm]}j{i}").id] for i in range(1, ARM_JOINTS + 1)])
+    lo, hi = m.jnt_range[[m.joint(f"{world.arms[arm]}j{i}").id for i in range(1, ARM_JOINTS + 1)]].T
+    q = np.array(seed if seed is not None else world.data.ctrl[world.arm_ctrl[arm]], dtype=np.float64)
+    site = world.grip_site[arm]
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    x_goal = None if yaw is None else np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    for _ in range(iters):
+        d.qpos[adr] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R = d.site_xmat[site].reshape(3, 3)
+        e_pos = target - d.site_xpos[site]
+        e_rot = np.cross(R[:, 2], DOWN)
+        if x_goal is not None:
+            e_rot = e_rot + np.cross(R[:, 0], x_goal)
+        if np.linalg.norm(e_pos) < 1e-3 and np.linalg.norm(e_rot) < 1e-2:
+            return q
+        mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        J = np.vstack([jacp[:, dofs], jacr[:, dofs]])
+        e = np.concatenate([e_pos, 0.3 * e_rot])
+        dq = J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(6), e)
+        q = np.clip(q + np.clip(dq, -0.3, 0.3), lo, hi)
+    if np.linalg.norm(e_pos) > 0.01:
+        raise IKError(f"arm {world.arms[arm] or 'arm'} cannot reach {np.round(target, 3)} (off by {np.linalg.norm(e_pos):.3f} m)")
+    return q
+
+
+def arm_base(world: World, arm: int) -> np.ndarray:
+    return world.data.xpos[world.model.body(f"{world.arms[arm]}base").id].copy()
+
+
+def home_target(world: World, arm: int) -> np.ndarray:
+    base_id = world.model.body(f"{world.arms[arm]}base").id
+    R = world.data.xmat[base_id].reshape(3, 3)
+    return world.data.xpos[base_id] + R @ HOME_OFFSET
+
+
+def home_configuration(world: World, arm: int) -> np.ndarray:
+    mujoco.mj_kinematics(world.model, world.data)
+    seed = np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0])
+    yaw = np.arctan2(*(world.data.xmat[world.model.body(f"{world.arms[arm]}base").id].reshape(3, 3)[[1, 0], 0]))
+    return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=seed)
+
+
+def _min_jerk(n: int) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, n + 1)[1:]
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+@dataclass
+class Segment:
+    label: str
+    start: int   # first control step (inclusive)
+    end: int     # last control step (exclusive)
+
+
+class Expert:
+    """Drives a World through skills, recording (action, skill) per control step via ``on_step``."""
+
+    def __init__(self, world: World, rng: np.random.Generator | None = None, on_step=None,
+                 primitive_prob: float = 0.15):
+        self.w = world
+        self.rng = rng or np.random.default_rng(0)
+        self.on_step = on_step
+        self.primitive_prob = primitive_prob
+        self.segments: list[Segment] = []
+        self.steps = 0
+        self.label = ""
+
+    # -- low-level motion -------------------------------------------------------------------
+    def _emit(self, action: np.ndarray) -> None:
+        if self.on_step is not None:
+            self.on_step(action, self.label)
+        self.w.step(action)
+        self.steps += 1
+
+    def _current(self) -> np.ndarray:
+        return self.w.hold_action()
+
+    def move_arm(self, arm: int, q_goal: np.ndarray | None, seconds: float, grip: float | None = None) -> None:
+        a0 = self._current()
+        off = arm * (ARM_JOINTS + 1)
+        q0 = a0[off:off + ARM_JOINTS].copy()
+        n = max(1, int(round(seconds * CONTROL_HZ)))
+        for s in _min_jerk(n):
+            a = a0.copy()
+            if q_goal is not None:
+                a[off:off + ARM_JOINTS] = q0 + s * (q_goal - q0)
+            if grip is not None:
+                a[off + ARM_JOINTS] = grip
+            self._emit(a)
+
+    def reach(self, arm: int, target, seconds: float, yaw: float | None = None, grip: float | None = None) -> None:
+        self.move_arm(arm, solve_ik(self.w, arm, np.asarray(target, dtype=np.float64), yaw=yaw), seconds, grip)
+
+    def wait(self, seconds: float) -> None:
+        for _ in range(int(round(seconds * CONTROL_HZ))):
+            self._emit(self._current())
+
+    # -- skills ----------------------------------------------------------------------------
+    def skill(self, label: str):
+        expert = self
+
+        class _Segment:
+            def __enter__(self):
+                expert.label = label
+                self.start = expert.steps
+
+            def __exit__(self, *exc):
+                if exc[0] is None:
+                    expert.segments.append(Segment(label, self.start, expert.steps))
+                expert.label = ""
+        return _Segment()
+
+    def arm_for(self, pos) -> int:
+        if len(self.w.arms) == 1:
+            return 0
+        bases = [arm_base(self.w, k) for k in range(len(self.w.arms))]
+        return int(np.argmin([np.linalg.norm(np.asarray(pos)[:2] - b[:2]) for b in bases]))
+
+    def _grasp_yaw(self, obj_id: str, arm: int) -> float:
+        """Hand x along the object's long axis, the turn nearest the arm's current heading."""
+        R = self.w.data.xmat[self.w.body[obj_id]].reshape(3, 3)
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        to_obj = self.w.position(obj_id)[:2] - arm_base(self.w, arm)[:2]
+        heading = float(np.arctan2(to_obj[1], to_obj[0]))
+        return min((yaw, yaw + np.pi, yaw - np.pi), key=lambda y: abs(np.angle(np.exp(1j * (y - heading)))))
+
+    def pick(self, obj_id: str, label: str) -> bool:
+        """Move above, descend, close, lift. True if the object is held at the end."""
+        arm = self.arm_for(self.w.position(obj_id))
+        with self.skill(label):
+            p = self.w.position(obj_id).copy()
+            yaw = self._grasp_yaw(obj_id, arm)
+            self.reach(arm, p + [0, 0, HOVER], 0.9, yaw=yaw, grip=0.0)
+            self.reach(arm, p + [0, 0, 0.005], 0.5, yaw=yaw)
+            self.move_arm(arm, None, 0.3, grip=1.0)
+            self.reach(arm, p + [0, 0, HOVER + 0.03], 0.5, yaw=yaw)
+        return self.w.held[arm] == obj_id
+
+    def place(self, obj_id: str, target, label: str, release_height: float = 0.05) -> None:
+        arm = self.w.held.index(obj_id) if obj_id in self.w.held else self.arm_for(target)
+        with self.skill(label):
+            target = np.asarray(target, dtype=np.float64)
+            self.reach(arm, target + [0, 0, release_height + 0.08], 0.8)
+            self.reach(arm, target + [0, 0, release_height], 0.3)
+            self.move_arm(arm, None, 0.25, grip=0.0)
+            self.reach(arm, target + [0, 0, release_height + 0.1], 0.4)
+
+    def go_home(self, label: str = "go back to home position") -> None:
+        with self.skill(label):
+            for k in range(len(self.w.arms)):
+                self.move_arm(k, home_configuration_now(self.w, k), 1.0, grip=0.0)
+
+    def primitive(self, arm: int) -> None:
+        """Sometimes a small corrective motion, as the paper extracts from teleoperation."""
+        if self.rng.random() >= self.primitive_prob:
+            return
+        side = {0: "", 1: "right "}.get(arm, "") if len(self.w.arms) == 1 else ("left " if arm == 0 else "right ")
+        choice = self.rng.integers(4)
+        grip = self.w.grip_position(arm)
+        if choice == 0:
+            label, delta = "go higher", [0, 0, 0.06]
+        elif choice == 1:
+            label, delta = "go lower", [0, 0, -0.04]
+        elif choice == 2:
+            label, delta = f"move the {side}arm to the left", [0, 0.05, 0]
+        else:
+            label, delta = f"move the {side}arm to the right", [0, -0.05, 0]
+        if len(self.w.arms) == 1:
+            label = label.replace("move the arm", "move the arm")
+        try:
+            q = solve_ik(self.w, arm, grip + np.asarray(delta))
+        except IKError:
+            return
+        with self.skill(label):
+            self.move_arm(arm, q, 0.8)
+
+    # -- base ------------------------------------------------------------------------------
+    def drive_to(self, goal_xy, goal_yaw: float, label: str) -> None:
+        """Turn toward the goal, drive to it, turn to the final heading (nonholonomic base)."""
+        with self.skill(label):
+            for phase in ("turn", "drive", "face"):
+                for _ in range(int(6 * CONTROL_HZ)):
+                    x, y, yaw = self.w.base_pose()
+                    d = np.asarray(goal_xy) - [x, y]
+                    dist = np.linalg.norm(d)
+                    heading = np.arctan2(d[1], d[0]) if phase != "face" else goal_yaw
+                    if phase == "drive" and dist > 0.02:
+                        heading = np.arctan2(d[1], d[0])
+                    err = float(np.angle(np.exp(1j * (heading - yaw))))
+                    if phase == "drive" and dist < 0.1:
+                        # back up or go ahead without turning around at the very end
+                        err = float(np.angle(np.exp(1j * (goal_yaw - yaw)))) if dist < 0.02 else err
+                    v = 0.0
+                    if phase == "drive":
+                        v = np.clip(2.0 * dist * np.cos(err), -0.5, 0.5)
+                        if dist < 0.01:
+                            break
+                    elif abs(err) < 0.01:
+                        break
+                    a = self._current()
+                    a[-2:] = [v, np.clip(3.0 * err, -1.5, 1.5)]
+                    self._emit(a)
+            self.wait(0.1)
+
+
+def home_configuration_now(world: World, arm: int) -> np.ndarray:
+    """Home joint angles for the arm where its base is now (the base may have moved)."""
+    base_id = world.model.body(f"{world.arms[arm]}base").id
+    yaw = float(np.arctan2(*(world.data.xmat[base_id].reshape(3, 3)[[1, 0], 0])))
+    try:
+        return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=world.data.ctrl[world.arm_ctrl[arm]].copy())
+    except IKError:  # from a contorted pose, start over from the canonical seed
+        return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0]))
+
+
+# --- whole tasks ---------------------------------------------------------------------------------
+def pick_label(world: World, obj_id: str) -> str:
+    o = world.layout.object(obj_id)
+    if world.domain == "sandwich" and o.kind == "bread":
+        return "pick up one slice of bread"
+    return f"pick up the {o.kind}" if world.domain != "table_bussing" else f"pick up the {o.color} {o.kind}"
+
+
+def place_label(world: World, obj_id: str, dest: str, first_bread: bool = True) -> str:
+    o = world.layout.object(obj_id)
+    if world.domain == "table_bussing":
+        return f"put the {o.kind} in the {'trash bin' if dest == 'trash_bin' else 'bussing box'}"
+    if world.domain == "sandwich":
+        if o.kind == "bread":
+            return "put the bread on the cutting board" if first_bread else "put the bread on top"
+        return f"put the {o.kind} on the bread"
+    return f"put the {o.kind} in the basket"
+
+
+BASKET_SLOTS = [(-0.05, -0.07), (-0.05, 0.07), (0.05, -0.07), (0.05, 0.07), (0.0, 0.0), (-0.05, 0.0), (0.05, 0.0)]
+SHELF_STOP = (0.68, 0.0, 0.0)     # base pose in front of the shelf
+TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
+
+
+def plan(world: World, spec: TaskSpec) -> list[tuple]:
+    """The oracle's skill sequence for a task: [(label, kind, args...)], kinds pick/place/drive/home."""
+    steps = []
+    if world.domain == "grocery":
+        steps.append(("go to the shelf", "drive", SHELF_STOP))
+    first_bread = True
+    for obj_id, dest in spec.targets.items():
+        if obj_id == "basket":
+            steps.append(("go to the table", "drive", TABLE_STOP))
+            steps.append(("pick up the basket", "pick", obj_id))
+            steps.append(("put the basket on the table", "place", obj_id, dest))
+            continue
+        steps.append((pick_label(world, obj_id), "pick", obj_id))
+        steps.append((place_label(world, obj_id, dest, first_bread), "place", obj_id, dest))
+        if world.layout.object(obj_id).kind == "bread":
+            first_bread = False
+    steps.append(("go back to home position", "home"))
+    return steps
+
+
+def place_target(world: World, obj_id: str, dest: str, stack: list) -> tuple[np.ndarray, float]:
+    """Where to release an object over its destination, and from what height above it."""
+    c = world.layout.container(dest)
+    center = world.position(dest).copy() if dest in world.body else np.array(c.pos, dtype=np.float64)
+    if dest == "cutting_board":  # stack: bread, fillings, bread
+        top = center[2] + 2 * c.half[2] + sum(2 * world.layout.object(o).kind_info.half_height for o in stack)
+        return np.array([center[0], center[1], top + world.layout.object(obj_id).kind_info.half_height]), 0.02
+    if obj_id == "basket":
+        return center + [0.0, 0.0, 0.0], 0.03
+    if dest == "basket":  # set each item down in its own spot, low, so tall items stay in
+        slot = BASKET_SLOTS[sum(world.in_container(o.id, "basket") for o in world.layout.objects) % len(BASKET_SLOTS)]
+        R = world.data.xmat[world.body["basket"]].reshape(3, 3)
+        half = world.layout.object(obj_id).kind_info.half_height
+        return center + R @ np.array([slot[0], slot[1], 0.0]) + [0.0, 0.0, half + 0.01], 0.0
+    return center + [0.0, 0.0, c.half[2]], 0.04
+
+
+def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
+    """Execute one plan step; False if it failed (object not grasped, unreachable)."""
+    label, kind = step[0], step[1]
+    w = expert.w
+    try:
+        if kind == "drive":
+            x, y, yaw = step[2]
+            expert.drive_to((x, y), yaw, label)
+        elif kind == "home":
+            expert.go_home(label)
+        elif kind == "pick":
+            ok = expert.pick(step[2], label)
+            if ok:
+                expert.primitive(w.held.index(step[2]))
+            return ok
+        elif kind == "place":
+            obj_id, dest = step[2], step[3]
+            target, height = place_target(w, obj_id, dest, stack)
+            expert.place(obj_id, target, label, height)
+            if dest == "cutting_board":
+                stack.append(obj_id)
+    except IKError:
+        return False
+    return True
+
+
+def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15) -> Expert:
+    """Run the oracle plan to the end, retrying a failed grasp once. Returns the expert (segments)."""
+    expert = Expert(world, rng, on_step, primitive_prob)
+    stack: list = []
+    for step in plan(world, spec):
+        if not run_step(expert, step, spec, stack) and step[1] == "pick":
+            run_step(expert, step, spec, stack)
+    return expert

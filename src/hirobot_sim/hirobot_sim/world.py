@@ -1,0 +1,230 @@
+"""The simulated robot: MuJoCo stepping at 500 Hz under 50 Hz actions, cameras, and grasp by attachment.
+
+Action layout per domain (what a real driver would accept, see bridge.py):
+  table_bussing  7: 6 arm joint targets (rad) + gripper (0 open .. 1 closed)
+  sandwich      14: left arm 6 + left gripper, right arm 6 + right gripper
+  grocery       16: the sandwich layout + base forward velocity (m/s) + base turn rate (rad/s)
+State (joint positions) has the same layout without the base velocities: 7, 14, 14 (+3 base pose for grocery).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import mujoco
+
+from .scene import ARM_JOINTS, IMAGE_SIZE, Layout, sample_layout, scene_xml
+
+CONTROL_HZ = 50
+PHYSICS_SUBSTEPS = 10          # 0.002 s timestep
+GRIPPER_OPEN = 0.04            # finger opening (m) at gripper command 0
+GRASP_RADIUS = 0.045           # how close the grip site must be to an object's center to take it
+BASE_LIMITS = (0.5, 1.5)       # max |forward velocity| (m/s), max |turn rate| (rad/s)
+ACTION_DIM = {"table_bussing": 7, "sandwich": 14, "grocery": 16}
+
+
+class World:
+    """One episode's MuJoCo world. ``step(action)`` advances one control period (20 ms)."""
+
+    def __init__(self, domain: str, seed: int, render: bool = True, image_size: int = IMAGE_SIZE):
+        self.layout: Layout = sample_layout(domain, seed)
+        self.domain, self.seed = domain, seed
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.layout))
+        self.data = mujoco.MjData(self.model)
+        self.arms = self.layout.arms
+        self.action_dim = ACTION_DIM[domain]
+        m = self.model
+        self.arm_qpos = [np.array([m.jnt_qposadr[m.joint(f"{p}j{i}").id] for i in range(1, ARM_JOINTS + 1)]) for p in self.arms]
+        self.finger_qpos = [m.jnt_qposadr[m.joint(f"{p}finger_l").id] for p in self.arms]
+        self.arm_ctrl = [np.array([m.actuator(f"{p}a{i}").id for i in range(1, ARM_JOINTS + 1)]) for p in self.arms]
+        self.grip_ctrl = [m.actuator(f"{p}gripper").id for p in self.arms]
+        self.grip_site = [m.site(f"{p}grip").id for p in self.arms]
+        self.hand_body = [m.body(f"{p}hand").id for p in self.arms]
+        self.base_qpos = m.jnt_qposadr[m.joint("base_x").id] if self.layout.mobile else None
+        self.free_ids = [o.id for o in self.layout.objects] + [c.id for c in self.layout.containers if c.free]
+        self.body = {name: m.body(name).id for name in self.free_ids}
+        self.qadr = {name: m.jnt_qposadr[m.body_jntadr[self.body[name]]] for name in self.free_ids}
+        self.vadr = {name: m.jnt_dofadr[m.body_jntadr[self.body[name]]] for name in self.free_ids}
+        self.attached: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}  # obj -> (parent body, rel pos, rel quat)
+        self.held: list[str | None] = [None] * len(self.arms)
+        self.gripper_cmd = np.zeros(len(self.arms))
+        self.time = 0.0
+        self.renderer = mujoco.Renderer(m, image_size, image_size) if render else None
+        self.reset_robot()
+
+    # -- state -------------------------------------------------------------------------------
+    def reset_robot(self) -> None:
+        from .expert import home_configuration  # IK lives with the expert
+
+        for k in range(len(self.arms)):
+            q = home_configuration(self, k)
+            self.data.qpos[self.arm_qpos[k]] = q
+            self.data.ctrl[self.arm_ctrl[k]] = q
+            self.data.qpos[self.finger_qpos[k]] = GRIPPER_OPEN
+            self.data.ctrl[self.grip_ctrl[k]] = GRIPPER_OPEN
+        if self.layout.mobile:
+            self._attach("basket", self.model.body("mobile_base").id)
+        mujoco.mj_forward(self.model, self.data)
+        for _ in range(100):  # let objects settle
+            self._physics_step()
+        self.time = 0.0
+        self.initial_positions = {o.id: self.position(o.id).copy() for o in self.layout.objects}
+
+    def joint_names(self) -> list[str]:
+        names = []
+        for p in self.arms:
+            names += [f"{p}j{i}" for i in range(1, ARM_JOINTS + 1)] + [f"{p}gripper"]
+        if self.layout.mobile:
+            names += ["base_x", "base_y", "base_yaw"]
+        return names
+
+    def state(self) -> np.ndarray:
+        """Joint positions in the action layout (gripper as 0 open .. 1 closed), then base x, y, yaw."""
+        parts = []
+        for k in range(len(self.arms)):
+            parts += [self.data.qpos[self.arm_qpos[k]], [1.0 - self.data.qpos[self.finger_qpos[k]] / GRIPPER_OPEN]]
+        if self.layout.mobile:
+            parts.append(self.data.qpos[self.base_qpos:self.base_qpos + 3])
+        return np.concatenate(parts).astype(np.float32)
+
+    def action_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = [], []
+        for k, p in enumerate(self.arms):
+            rng = self.model.jnt_range[[self.model.joint(f"{p}j{i}").id for i in range(1, ARM_JOINTS + 1)]]
+            lo += list(rng[:, 0]) + [0.0]
+            hi += list(rng[:, 1]) + [1.0]
+        if self.layout.mobile:
+            lo += [-BASE_LIMITS[0], -BASE_LIMITS[1]]
+            hi += [BASE_LIMITS[0], BASE_LIMITS[1]]
+        return np.array(lo, np.float32), np.array(hi, np.float32)
+
+    def hold_action(self) -> np.ndarray:
+        """The action that keeps the robot where it is commanded now (used when no chunk arrives)."""
+        parts = []
+        for k in range(len(self.arms)):
+            parts += [self.data.ctrl[self.arm_ctrl[k]], [self.gripper_cmd[k]]]
+        if self.layout.mobile:
+            parts.append([0.0, 0.0])
+        return np.concatenate(parts).astype(np.float32)
+
+    def position(self, name: str) -> np.ndarray:
+        return self.data.xpos[self.body[name]] if name in self.body else self.data.xpos[self.model.body(name).id]
+
+    def grip_position(self, arm: int) -> np.ndarray:
+        return self.data.site_xpos[self.grip_site[arm]].copy()
+
+    def base_pose(self) -> np.ndarray:
+        return self.data.qpos[self.base_qpos:self.base_qpos + 3].copy() if self.layout.mobile else np.zeros(3)
+
+    # -- stepping ----------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> None:
+        """Apply one (already validated) action for one control period."""
+        a = np.asarray(action, dtype=np.float64)
+        for k in range(len(self.arms)):
+            off = k * (ARM_JOINTS + 1)
+            self.data.ctrl[self.arm_ctrl[k]] = a[off:off + ARM_JOINTS]
+            self.gripper_cmd[k] = float(np.clip(a[off + ARM_JOINTS], 0.0, 1.0))
+            self.data.ctrl[self.grip_ctrl[k]] = GRIPPER_OPEN * (1.0 - self.gripper_cmd[k])
+        base_vel = a[-2:] if self.layout.mobile else None
+        for _ in range(PHYSICS_SUBSTEPS):
+            if base_vel is not None:
+                self._drive(base_vel, self.model.opt.timestep)
+            self._physics_step()
+        self._update_grasps()
+        self.time += 1.0 / CONTROL_HZ
+
+    def _drive(self, vel: np.ndarray, dt: float) -> None:
+        """Kinematic nonholonomic base: forward velocity along its heading and a turn rate."""
+        q = self.data.qpos
+        x, y, yaw = q[self.base_qpos:self.base_qpos + 3]
+        q[self.base_qpos:self.base_qpos + 3] = (x + vel[0] * np.cos(yaw) * dt, y + vel[0] * np.sin(yaw) * dt, yaw + vel[1] * dt)
+        self.data.qvel[self.model.jnt_dofadr[self.model.joint("base_x").id]:][:3] = 0.0
+
+    def _physics_step(self) -> None:
+        mujoco.mj_step(self.model, self.data)
+        if self.attached:
+            self._enforce_attachments()
+
+    def _enforce_attachments(self) -> None:
+        # parents first: the basket follows the base before the items in it follow the basket
+        for name in sorted(self.attached, key=lambda n: n not in self.layout.containers_ids()):
+            parent, rel_pos, rel_quat = self.attached[name]
+            ppos, pquat = self.data.xpos[parent], self.data.xquat[parent]
+            pos = ppos + _rotate(pquat, rel_pos)
+            quat = np.empty(4)
+            mujoco.mju_mulQuat(quat, pquat, rel_quat)
+            adr, vadr = self.qadr[name], self.vadr[name]
+            self.data.qpos[adr:adr + 3] = pos
+            self.data.qpos[adr + 3:adr + 7] = quat
+            self.data.qvel[vadr:vadr + 6] = 0.0
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def _attach(self, name: str, parent_body: int) -> None:
+        mujoco.mj_kinematics(self.model, self.data)
+        ppos, pquat = self.data.xpos[parent_body], self.data.xquat[parent_body]
+        inv = np.empty(4)
+        mujoco.mju_negQuat(inv, pquat)
+        rel_pos = _rotate(inv, self.data.xpos[self.body[name]] - ppos)
+        rel_quat = np.empty(4)
+        mujoco.mju_mulQuat(rel_quat, inv, self.data.xquat[self.body[name]])
+        self.attached[name] = (parent_body, rel_pos, rel_quat)
+
+    def _update_grasps(self) -> None:
+        for k in range(len(self.arms)):
+            closing = self.gripper_cmd[k] > 0.5
+            if self.held[k] is not None and not closing:
+                self.attached.pop(self.held[k], None)
+                self.held[k] = None
+            elif self.held[k] is None and closing:
+                target = self._graspable(k)
+                if target is not None:
+                    self.attached.pop(target, None)  # taking it out of the basket
+                    self._attach(target, self.hand_body[k])
+                    self.held[k] = target
+        if self.layout.mobile:  # items that came to rest in the basket ride along with it
+            for o in self.layout.objects:
+                if o.id not in self.attached and self.in_container(o.id, "basket") and \
+                        np.linalg.norm(self.data.qvel[self.vadr[o.id]:self.vadr[o.id] + 3]) < 0.05:
+                    self._attach(o.id, self.body["basket"])
+
+    def _graspable(self, arm: int) -> str | None:
+        grip = self.grip_position(arm)
+        held = set(self.held)
+        best, best_d = None, GRASP_RADIUS
+        for name in self.free_ids:
+            if name in held:
+                continue
+            d = np.linalg.norm(self.position(name) - grip)
+            if d < best_d:
+                best, best_d = name, d
+        return best
+
+    # -- queries -----------------------------------------------------------------------------
+    def in_container(self, obj_id: str, container_id: str) -> bool:
+        c = self.layout.container(container_id)
+        p = self.position(obj_id)
+        center = self.position(container_id) if container_id in self.body else np.array(c.pos)
+        local = p - center
+        if c.free:  # the basket turns with whatever carries it
+            local = self.data.xmat[self.body[container_id]].reshape(3, 3).T @ local
+        hx, hy, hz = c.half
+        top = 0.15 if hz <= 0.01 else hz + 0.06  # boards and tables hold stacks; boxes up to their rim
+        return abs(local[0]) <= hx + 0.01 and abs(local[1]) <= hy + 0.01 and -0.01 <= local[2] <= top
+
+    def render(self, camera: str) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image of one camera."""
+        self.renderer.update_scene(self.data, camera)
+        return self.renderer.render().copy()
+
+    def images(self) -> dict[str, np.ndarray]:
+        return {c: self.render(c) for c in self.layout.cameras}
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+def _rotate(quat: np.ndarray, vec: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(vec, dtype=np.float64), quat)
+    return out

@@ -10,6 +10,10 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>hirobot_common</exec_depend>
   <exec_depend>hirobot_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <!-- mujoco (PyPI mujoco==4.0.1) has no rosdep key: scripts/setup installs it -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -16,5 +16,10 @@ setup(
     maintainer_email="dev@hirobot.invalid",
     description="MuJoCo worlds of the three Hi Robot domains, the scripted expert, task scoring, and the robot bridge node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            "robot_bridge = hirobot_sim.bridge:main",
+            "demos = hirobot_sim.tools:main",
+        ],
+    },
 )

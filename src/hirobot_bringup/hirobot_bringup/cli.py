@@ -248,6 +248,12 @@ def cmd_topics(args) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------------------
+def cmd_demos(args) -> int:
+    from hirobot_sim.tools import main as demos_main
+
+    return demos_main(args.demo_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from hirobot_common import topics as t
 
@@ -305,6 +311,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = bag.add_parser("reindex", help="repair a bag whose recorder was killed")
     p.add_argument("bag")
     p.set_defaults(func=cmd_bag_reindex)
+
+    p = sub.add_parser("demos", help="generate, render and snapshot demonstration episodes (see: hirobot demos -h)",
+                       add_help=False)
+    p.add_argument("demo_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_demos)
 
     p = sub.add_parser("topics", help="list live topics with publishers, subscribers and rates")
     p.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates (default 2)")

@@ -272,7 +272,7 @@ def place_label(world: World, obj_id: str, dest: str, first_bread: bool = True) 
 
 
 BASKET_SLOTS = [(-0.05, -0.07), (-0.05, 0.07), (0.05, -0.07), (0.05, 0.07), (0.0, 0.0), (-0.05, 0.0), (0.05, 0.0)]
-SHELF_STOP = (0.68, 0.0, 0.0)     # base pose in front of the shelf
+SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 
 

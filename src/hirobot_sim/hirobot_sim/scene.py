@@ -106,7 +106,7 @@ def sample_layout(domain: str, seed: int) -> Layout:
     else:
         lay = Layout(domain, seed, arms=["left_", "right_"], cameras=["base", "left_wrist", "right_wrist"], mobile=True)
         # the shelf is 1.2 m ahead of the start, the checkout table 0.9 m behind; the basket rides on the base
-        lay.containers = [ContainerSpec("basket", "basket", (0.33, 0.0, 0.201), (0.1, 0.13, 0.07), "orange", free=True),
+        lay.containers = [ContainerSpec("basket", "basket", (0.3, 0.0, 0.201), (0.1, 0.13, 0.07), "orange", free=True),
                           ContainerSpec("table", "table", (-0.95, 0.0, 0.3), (0.25, 0.3, 0.0), "beige")]
         n = rng.integers(4, 7)
         chosen = list(rng.choice(kinds(domain), n, replace=False))
@@ -131,7 +131,8 @@ ROBOT = 'contype="0" conaffinity="0"'
 
 def arm_xml(prefix: str, pos, yaw: float = 0.0, wrist_camera: str | None = None) -> str:
     """A 6-DoF arm (yaw, 3 pitch joints, roll, hand rotation) with a parallel gripper; reach ~0.7 m."""
-    cam = (f'<camera name="{wrist_camera}" pos="0 -0.06 0.0" xyaxes="-1 0 0 0 -0.6 0.8" fovy="75"/>'
+    # beside the hand, looking along the approach direction, tilted toward the fingertips
+    cam = (f'<camera name="{wrist_camera}" pos="0.045 0 0.0" xyaxes="0 1 0 0.95 0 0.3" fovy="80"/>'
            if wrist_camera else "")
     return f"""
     <body name="{prefix}base" pos="{pos[0]} {pos[1]} {pos[2]}" euler="0 0 {yaw}" gravcomp="1">

@@ -140,6 +140,14 @@ class BagReader:
         want = set(topics) if topics is not None else None
         yield from self._scan(want, start_ns, with_data=True)
 
+    def custom_data(self) -> dict:
+        """metadata.yaml's custom_data (string key/values), {} if there is none."""
+        meta = self.path / "metadata.yaml"
+        if not meta.is_file():
+            return {}
+        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+        return dict(info.get("custom_data") or {})
+
     def time_range(self) -> tuple[int, int]:
         first = last = None
         for m in self.messages():

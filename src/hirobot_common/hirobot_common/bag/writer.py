@@ -17,7 +17,7 @@ METADATA_VERSION = 9
 COMPRESSION = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
 
 
-def metadata_dict(files: list[dict], topics: list[dict], compression: str) -> dict:
+def metadata_dict(files: list[dict], topics: list[dict], compression: str, custom: dict | None = None) -> dict:
     """The metadata.yaml content of a bag. ``files``: {path, start_ns, end_ns, count}; ``topics``:
     {name, type, qos (list of dicts), type_hash, count}."""
     start = min((f["start_ns"] for f in files if f["count"]), default=0)
@@ -55,7 +55,7 @@ def metadata_dict(files: list[dict], topics: list[dict], compression: str) -> di
                 }
                 for f in files
             ],
-            "custom_data": {"recorder": "hirobot", "mcap_chunk_compression": compression},
+            "custom_data": {"recorder": "hirobot", "mcap_chunk_compression": compression, **(custom or {})},
             "ros_distro": "jazzy",
         }
     }
@@ -113,6 +113,7 @@ class BagWriter:
         self._count = 0
         self._flushed = (0, 0, 0)  # count, start_ns, end_ns as of the last flush
         self._closed = False
+        self.custom_data: dict[str, str] = {}  # string key/values for metadata.yaml's custom_data
 
     # -- topics -------------------------------------------------------------------------------
     def add_topic(self, name: str, type_name: str, qos_profiles: list[dict],
@@ -178,7 +179,7 @@ class BagWriter:
         key = "flushed" if flushed_only else "count"
         topics = [dict(t, count=t[key]) for t in self._topics.values()]
         files = [{"path": self.file_name, "start_ns": start, "end_ns": end, "count": count}]
-        return metadata_dict(files, topics, self.compression)
+        return metadata_dict(files, topics, self.compression, self.custom_data)
 
     def _write_metadata(self, flushed_only: bool) -> None:
         write_metadata_yaml(self.dir, self._metadata(flushed_only))

@@ -17,7 +17,8 @@ with the reason logged; the node keeps running.
 
 from __future__ import annotations
 
-import numpy as np
+import re
+
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
@@ -108,7 +109,8 @@ class RobotBridge(Node):
                                            msg.control_period, self.low, self.high)
             start = self.executor_.submit(actions, _seconds(msg.header.stamp), msg.control_period, now)
         except ChunkRejected as exc:
-            self._warn("reject", f"rejected action chunk for '{msg.command}': {exc}")
+            # one line per kind of problem every 2 s: a flood of bad chunks cannot flood the log
+            self._warn("reject:" + re.sub(r"[-\d.]+", "#", str(exc)), f"rejected action chunk for '{msg.command}': {exc}")
             return
         if note:
             self._warn("clamp", f"chunk for '{msg.command}': {note}")

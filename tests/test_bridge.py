@@ -1,0 +1,52 @@
+"""The robot bridge node in its own process, driven by a chunk publisher in another."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+from conftest import TESTS, run_hirobot
+from hirobot_bringup.launcher import executable_path
+
+BRIDGE = [executable_path("hirobot_sim", "robot_bridge"), "--ros-args", "-p", "domain:=table_bussing",
+          "-p", "seed:=0", "-p", "chunk_timeout:=0.5"]
+
+
+def j1_between(samples, t_from, t_to):
+    return np.array([q[0] for t, q in samples if t_from <= t < t_to])
+
+
+def test_bridge_executes_switches_holds_and_survives_bad_chunks(spawn):
+    bridge = spawn(BRIDGE, "bridge")
+    bridge.wait_for("episode: table_bussing seed 0")
+    driver = spawn([sys.executable, str(TESTS / "chunk_driver.py")], "driver")
+    assert driver.wait(60) == 0, driver.text()
+    run = json.loads(driver.text().strip().splitlines()[-1])
+    samples = run["samples"]
+    start = samples[0][1][0]
+    # chunk A: joint 1 rises along the sweep
+    during_a = j1_between(samples, 0.25, 0.5)
+    assert during_a.min() > start + 0.05, during_a
+    # chunk B arrives at 0.5 s and takes over at once: joint 1 heads for -0.4 and gets there
+    assert j1_between(samples, 0.7, 0.8).max() < during_a.max()
+    settled = j1_between(samples, 1.2, 1.5)
+    assert abs(settled.mean() + 0.4) < 0.05, settled
+    # nothing valid after B (ends at 1.5 s, timeout 0.5 s): the arm holds where it is
+    held = j1_between(samples, 2.1, 3.0)
+    assert len(held) > 30 and np.ptp(held) < 0.01 and abs(held.mean() + 0.4) < 0.05
+    # malformed chunks are rejected with a reason; the bridge keeps publishing and does not move
+    after = j1_between(samples, 3.1, 3.6)
+    assert len(after) > 15 and np.ptp(after) < 0.01
+    bridge.wait_for("rejected action chunk for 'nan': non-finite action value at row 3, dim 2")
+    bridge.wait_for("rejected action chunk for 'wrong_dim': action_dim 14 but this robot takes 7-D actions")
+    bridge.wait_for("rejected action chunk for 'wrong_size': data has 13 values, expected horizon x action_dim = 70")
+    assert bridge.popen.poll() is None
+
+
+def test_bridge_reports_bad_parameters(tmp_path):
+    import subprocess
+
+    bad = subprocess.run([*map(str, BRIDGE[:2]), "-p", "domain:=kitchen"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown domain 'kitchen'" in bad.stdout + bad.stderr

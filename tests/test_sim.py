@@ -1,0 +1,163 @@
+"""The MuJoCo world without ROS: scenes, seeds, the scorer, the expert, episodes, chunk execution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hirobot_sim.execution import ChunkExecutor, ChunkRejected, validate_chunk
+from hirobot_sim.scene import DOMAINS, sample_layout
+from hirobot_sim.tasks import TaskSpec, make_task, score, score_world, tasks_for
+from hirobot_sim.world import ACTION_DIM, World
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_scene_loads_and_renders_every_camera(domain):
+    world = World(domain, seed=0)
+    try:
+        assert len(world.layout.cameras) == (2 if domain == "table_bussing" else 3)
+        for cam, img in world.images().items():
+            assert img.shape == (224, 224, 3) and img.dtype == np.uint8
+            assert img.std() > 10, f"{cam} image is flat"
+        assert world.state().shape == ({"table_bussing": 7, "sandwich": 14, "grocery": 17}[domain],)
+        lo, hi = world.action_limits()
+        assert lo.shape == hi.shape == (ACTION_DIM[domain],)
+    finally:
+        world.close()
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_seeds_reproduce_layouts(domain):
+    a, b, c = sample_layout(domain, 7), sample_layout(domain, 7), sample_layout(domain, 8)
+    assert [(o.kind, o.color, o.pos) for o in a.objects] == [(o.kind, o.color, o.pos) for o in b.objects]
+    assert [(o.kind, o.color, o.pos) for o in a.objects] != [(o.kind, o.color, o.pos) for o in c.objects]
+    w1, w2 = World(domain, 7, render=False), World(domain, 7, render=False)
+    assert np.array_equal(w1.data.qpos, w2.data.qpos)
+
+
+def test_unknown_domain_and_task_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown domain 'kitchen'"):
+        sample_layout("kitchen", 0)
+    with pytest.raises(ValueError, match="unknown table bussing task"):
+        make_task(sample_layout("table_bussing", 0), "juggle")
+
+
+# --- scorer on constructed states ------------------------------------------------------------------
+SPEC = TaskSpec("table_bussing", "only_trash", "clean up only the trash",
+                targets={"cup": "trash_bin", "wrapper": "trash_bin"}, forbidden=["plate"])
+START = {"cup": (0.4, 0, 0), "wrapper": (0.5, 0.1, 0), "plate": (0.4, -0.2, 0)}
+
+
+def test_scorer_counts_objects_in_place():
+    where = {"cup": "trash_bin"}
+    s = score(SPEC, START, START, lambda o, c: where.get(o) == c)
+    assert s.progress == 0.5 and s.placed == ["cup"] and s.violations == [] and not s.success
+    where["wrapper"] = "trash_bin"
+    assert score(SPEC, START, START, lambda o, c: where.get(o) == c).success
+
+
+def test_scorer_flags_moved_or_binned_forbidden_objects():
+    moved = dict(START, plate=(0.45, -0.2, 0))
+    inside = {"cup": "trash_bin", "wrapper": "trash_bin"}
+    s = score(SPEC, moved, START, lambda o, c: inside.get(o) == c)
+    assert s.progress == 1.0 and s.violations == ["plate"] and not s.success
+    nudged = dict(START, plate=(0.41, -0.2, 0))  # 1 cm: within tolerance
+    assert score(SPEC, nudged, START, lambda o, c: inside.get(o) == c).violations == []
+    binned = dict(inside, plate="trash_bin")
+    assert score(SPEC, START, START, lambda o, c: binned.get(o) == c).violations == ["plate"]
+
+
+def test_task_library_semantics():
+    lay = sample_layout("table_bussing", 1)
+    spec = make_task(lay, "only_trash")
+    assert all(lay.object(o).kind_info.category == "trash" and d == "trash_bin" for o, d in spec.targets.items())
+    assert all(lay.object(o).kind_info.category != "trash" for o in spec.forbidden)
+    sandwich = sample_layout("sandwich", 2)
+    veg = make_task(sandwich, "vegetarian")
+    assert not any("meat" in sandwich.object(o).kind_info.attributes for o in veg.targets)
+    first, *_, last = veg.targets
+    assert sandwich.object(first).kind == sandwich.object(last).kind == "bread"
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_expert_completes_a_task(domain):
+    from hirobot_sim.expert import run_task
+
+    world = World(domain, 5, render=False)
+    spec = make_task(world.layout, tasks_for(world.layout)[0])
+    expert = run_task(world, spec, rng=np.random.default_rng(5))
+    result = score_world(spec, world)
+    assert result.success, (spec.to_dict(), result)
+    labels = [s.label for s in expert.segments]
+    assert labels[-1] == "go back to home position" and any(lab.startswith("pick up") for lab in labels)
+    durations = [(s.end - s.start) / 50 for s in expert.segments]
+    assert all(0.3 <= d <= 8.0 for d in durations), durations
+
+
+def test_episode_round_trip_and_cache(tmp_path):
+    from hirobot_sim.episodes import DemoDataset, load_episode, record_episode
+
+    summary = record_episode("table_bussing", 3, tmp_path)
+    assert summary["success"]
+    ep = load_episode(tmp_path / "table_bussing_00003")
+    assert ep.action.shape == (summary["steps"], 7) and ep.state.shape == (summary["steps"], 7)
+    assert set(ep.images) == {"shoulder", "wrist"} and ep.images["wrist"].shape[1:] == (224, 224, 3)
+    assert len(ep.image_steps) == -(-summary["steps"] // 5)
+    # segments tile the episode and carry the labels each step was recorded with
+    assert ep.segments[0]["start"] == 0 and ep.segments[-1]["end"] == ep.num_steps
+    for a, b in zip(ep.segments, ep.segments[1:]):
+        assert a["end"] == b["start"]
+    for seg in ep.segments:
+        assert set(ep.labels[seg["start"]:seg["end"]]) == {seg["label"]}
+    ds = DemoDataset(tmp_path)
+    first, again = ds.episode(0), ds.episode(0)
+    assert list(ds.cache_dir.glob("*.npz")) and np.array_equal(first.action, again.action)
+    assert np.array_equal(first.images["wrist"], ep.images["wrist"]) and again.labels == ep.labels
+    # a truncated episode is refused, not half-loaded
+    mcap = next((tmp_path / "table_bussing_00003").glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        load_episode(tmp_path / "table_bussing_00003")
+
+
+# --- chunk execution ---------------------------------------------------------------------------
+LOW, HIGH = np.full(2, -1.0, np.float32), np.full(2, 1.0, np.float32)
+
+
+def chunk(values):
+    return np.asarray(values, np.float32).reshape(-1, 2)
+
+
+def test_executor_plays_rows_on_time_and_holds_after_timeout():
+    ex = ChunkExecutor(timeout=0.1)
+    assert ex.submit(chunk([[0, 0], [1, 0], [2, 0]]) / 4, stamp=10.0, period=0.02, now=10.0) == 0
+    assert ex.action_at(10.0)[0][0] == 0 and ex.action_at(10.021)[0][0] == 0.25 and ex.action_at(10.045)[0][0] == 0.5
+    assert ex.action_at(10.1)[1] == "last row"
+    assert ex.action_at(10.2) == (None, "hold")
+
+
+def test_newer_chunk_takes_over_at_the_current_index_and_skips_the_past():
+    ex = ChunkExecutor(timeout=0.5)
+    ex.submit(chunk(np.zeros((10, 2))), stamp=0.0, period=0.02, now=0.0)
+    ex.action_at(0.0)
+    newer = chunk(np.arange(20).repeat(2) / 100)
+    start = ex.submit(newer, stamp=0.05, period=0.02, now=0.091)  # arrives 41 ms after its stamp
+    assert start == 2  # rows 0 and 1 were due before it arrived: skipped, not replayed
+    assert ex.action_at(0.091)[0][0] == pytest.approx(0.02)
+    assert ex.action_at(0.111)[0][0] == pytest.approx(0.03)
+    with pytest.raises(ChunkRejected, match="stamped"):
+        ex.submit(newer, stamp=0.01, period=0.02, now=0.12)
+    with pytest.raises(ChunkRejected, match="stale"):
+        ex.submit(chunk(np.zeros((2, 2))), stamp=0.06, period=0.02, now=1.0)
+
+
+def test_validation_rejects_bad_chunks_and_clamps_limits():
+    good = np.zeros(6, np.float32)
+    validate_chunk(good, 3, 2, 2, 0.02, LOW, HIGH)
+    for data, h, d, period, why in [(good, 3, 3, 0.02, "action_dim 3"), (good[:5], 3, 2, 0.02, "5 values"),
+                                    (np.array([0, 0, np.nan, 0, 0, 0]), 3, 2, 0.02, "non-finite"),
+                                    (good, 3, 2, 0.0, "control_period"), (good, 0, 2, 0.02, "horizon")]:
+        with pytest.raises(ChunkRejected, match=why):
+            validate_chunk(data, h, d, 2, period, LOW, HIGH)
+    clamped, note = validate_chunk(np.array([0, 5, 0, 0, -3, 0]), 3, 2, 2, 0.02, LOW, HIGH)
+    assert clamped.max() == 1.0 and clamped.min() == -1.0 and "clamped" in note

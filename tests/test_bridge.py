@@ -45,6 +45,17 @@ def test_bridge_executes_switches_holds_and_survives_bad_chunks(spawn):
     assert bridge.popen.poll() is None
 
 
+def test_reset_service_switches_episodes_and_refuses_bad_ones(spawn):
+    bridge = spawn(BRIDGE, "bridge")
+    bridge.wait_for("episode: table_bussing seed 0")
+    ok = run_hirobot("reset", "--domain", "sandwich", "--seed", "2", "--task", "vegetarian")
+    assert ok.returncode == 0 and "sandwich seed 2, task vegetarian: make a vegetarian sandwich" in ok.stdout, ok.stderr
+    bridge.wait_for("episode: sandwich seed 2")
+    bad = run_hirobot("reset", "--domain", "sandwich", "--task", "juggle")
+    assert bad.returncode == 2 and "unknown sandwich task 'juggle'" in bad.stderr
+    assert bridge.popen.poll() is None
+
+
 def test_bridge_reports_bad_parameters(tmp_path):
     import subprocess
 

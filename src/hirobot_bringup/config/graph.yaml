@@ -7,6 +7,10 @@
 #   enabled               false: listed but not started (turn on with --enable NAME)
 parameters: params.yaml   # relative to this file
 nodes:
+  - name: robot_bridge
+    package: hirobot_sim
+    executable: robot_bridge
+    required: true
   - name: console
     package: hirobot_bringup
     executable: console

@@ -1,4 +1,13 @@
 # Parameters of every hirobot node, one section per node name (ROS 2 parameter file format).
+robot_bridge:
+  ros__parameters:
+    domain: table_bussing     # table_bussing | sandwich | grocery
+    seed: 0
+    task: ""                  # "" = the domain's task for this seed; e.g. only_trash, vegetarian, sweet:2
+    camera_rate: 10.0
+    status_rate: 2.0
+    chunk_timeout: 0.5        # seconds with nothing to play before holding position
+
 console:
   ros__parameters: {}
 
@@ -6,7 +15,10 @@ bag_recorder:
   ros__parameters:
     output: ""                # "" = bags/hirobot_<date>-<time>
     topics: ["/hirobot/prompt", "/hirobot/interjection", "/hirobot/command", "/hirobot/utterance",
-             "/hirobot/action_chunk", "/hirobot/joint_states", "/hirobot/episode_status"]
+             "/hirobot/action_chunk", "/hirobot/joint_states", "/hirobot/episode_status",
+             "/hirobot/camera/shoulder/image_raw", "/hirobot/camera/wrist/image_raw",
+             "/hirobot/camera/base/image_raw", "/hirobot/camera/left_wrist/image_raw",
+             "/hirobot/camera/right_wrist/image_raw"]
     compression: none         # none | zstd | lz4 (MCAP chunk compression)
     flush_period: 0.5         # seconds; the most a killed recorder can lose
     discovery_period: 0.25

@@ -248,6 +248,30 @@ def cmd_topics(args) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------------------
+def cmd_reset(args) -> int:
+    import rclpy
+
+    from hirobot_common import topics as t
+    from hirobot_common.ros_util import ros_context
+    from hirobot_msgs.srv import ResetEpisode
+
+    with ros_context():
+        node = rclpy.create_node("hirobot_cli")
+        client = node.create_client(ResetEpisode, t.RESET)
+        if not client.wait_for_service(timeout_sec=args.timeout):
+            return _err(f"no {t.RESET} service after {args.timeout:g} s (is the robot bridge running?)", EXIT_NO_LISTENER)
+        future = client.call_async(ResetEpisode.Request(domain=args.domain, seed=args.seed, task=args.task))
+        rclpy.spin_until_future_complete(node, future, timeout_sec=60)
+        result = future.result()
+        node.destroy_node()
+    if result is None:
+        return _err("the reset did not answer within 60 s", EXIT_FAIL)
+    if not result.success:
+        return _err(f"reset refused: {result.message}", EXIT_USAGE)
+    print(f"reset: {result.message}")
+    return EXIT_OK
+
+
 def cmd_demos(args) -> int:
     from hirobot_sim.tools import main as demos_main
 
@@ -311,6 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = bag.add_parser("reindex", help="repair a bag whose recorder was killed")
     p.add_argument("bag")
     p.set_defaults(func=cmd_bag_reindex)
+
+    p = sub.add_parser("reset", help="start a new episode on the robot bridge (domain, seed, task)")
+    p.add_argument("--domain", default="", help="table_bussing | sandwich | grocery (default: keep)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="", help="task id, e.g. only_trash, vegetarian, sweet:2 (default: the seed's)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the service")
+    p.set_defaults(func=cmd_reset)
 
     p = sub.add_parser("demos", help="generate, render and snapshot demonstration episodes (see: hirobot demos -h)",
                        add_help=False)

@@ -179,7 +179,11 @@ class Expert:
         arm = self.w.held.index(obj_id) if obj_id in self.w.held else self.arm_for(target)
         with self.skill(label):
             target = np.asarray(target, dtype=np.float64)
-            self.reach(arm, target + [0, 0, release_height + 0.08], 0.8)
+            # travel at the height of the higher end, then descend: the carried object does not sweep
+            # through its neighbours on the way
+            transit = max(self.w.grip_position(arm)[2], target[2] + release_height + 0.08)
+            self.reach(arm, [target[0], target[1], transit], 0.8)
+            self.reach(arm, target + [0, 0, release_height + 0.08], 0.2)
             self.reach(arm, target + [0, 0, release_height], 0.3)
             self.move_arm(arm, None, 0.25, grip=0.0)
             self.reach(arm, target + [0, 0, release_height + 0.1], 0.4)

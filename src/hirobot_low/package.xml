@@ -10,6 +10,7 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>hirobot_common</exec_depend>
   <exec_depend>hirobot_msgs</exec_depend>
+  <!-- torch (PyPI torch==2.13.0 CPU) has no rosdep key: scripts/setup installs it -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,0 +1,87 @@
+"""Configuration of the low-level policy: a pi0-style flow-matching vision-language-action model."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass
+class FlowVLAConfig:
+    """Every field of the low-level policy. One config (and checkpoint) per domain.
+
+    Input / output structure
+      cameras: camera names, in the order their image tokens enter the prefix.
+      image_size: images are resized from the robot's 224x224 to this before encoding.
+      state_dim: joint-state length of the domain (7, 14, 17); padded to ``max_state_dim``.
+      action_dim: action length of the domain (7, 14, 16); padded to ``max_action_dim`` with a mask,
+        as pi0 does, so one architecture serves every embodiment.
+      horizon: H, actions per chunk (50 at 50 Hz = 1 s).
+    Architecture
+      d_model, n_heads, ff_mult: transformer width, heads, MLP expansion.
+      prefix_layers: layers of the bidirectional prefix transformer (images, command, state).
+      expert_layers: layers of the action expert; each attends to the prefix (KV computed once per
+        chunk) and to the other action tokens.
+      image_grid: each camera becomes image_grid x image_grid tokens.
+      text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
+    Inference
+      num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
+    Training
+      lr, warmup_steps, betas, weight_decay, grad_clip, ema_decay: the paper's recipe (AdamW 0.9/0.95,
+        no weight decay, clip 1, EMA 0.999, warm-up then constant).
+    """
+
+    # Input / output structure
+    cameras: tuple = ("shoulder", "wrist")
+    image_size: int = 96
+    state_dim: int = 7
+    action_dim: int = 7
+    max_state_dim: int = 17
+    max_action_dim: int = 16
+    horizon: int = 50
+    # Architecture
+    d_model: int = 128
+    n_heads: int = 4
+    ff_mult: int = 4
+    prefix_layers: int = 3
+    expert_layers: int = 3
+    image_grid: int = 4
+    text_dim: int = 384
+    text_tokens: int = 2
+    dropout: float = 0.0
+    # Inference
+    num_steps: int = 10
+    # Training
+    lr: float = 3e-4
+    warmup_steps: int = 500
+    betas: tuple = (0.9, 0.95)
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.cameras = tuple(self.cameras)
+        self.betas = tuple(self.betas)
+        if not self.cameras:
+            raise ValueError("cameras must name at least one camera")
+        if not 0 < self.state_dim <= self.max_state_dim:
+            raise ValueError(f"state_dim {self.state_dim} must be in 1..max_state_dim={self.max_state_dim}")
+        if not 0 < self.action_dim <= self.max_action_dim:
+            raise ValueError(f"action_dim {self.action_dim} must be in 1..max_action_dim={self.max_action_dim}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads}")
+        if self.image_size % 8 or self.image_size // 8 < self.image_grid:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of 8 and >= 8 * image_grid")
+        if self.horizon < 1 or self.num_steps < 1:
+            raise ValueError("horizon and num_steps must be >= 1")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FlowVLAConfig":
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config field(s) {sorted(unknown)}: checkpoint from a newer hirobot?")
+        return cls(**d)

@@ -1,0 +1,204 @@
+"""A pi0-style flow-matching VLA, small enough to run a chunk in tens of ms on one CPU core.
+
+Prefix (bidirectional): image tokens of every camera, command tokens (from a sentence embedding),
+one state token. Suffix: H action tokens, processed by an action expert whose every layer attends to
+the prefix (keys/values computed once per chunk: the KV cache) and to all action tokens. The prefix
+never attends to actions, so the attention mask is pi0's blockwise one:
+
+                 prefix  actions
+    prefix   [    1        0    ]
+    actions  [    1        1    ]
+
+The expert predicts the flow-matching velocity v(x_tau, tau) that carries noise (tau=1) to actions
+(tau=0); sampling integrates it with ``num_steps`` Euler steps. Actions and state are normalized with
+statistics stored in the weights (buffers), and padded to max dims with masks (7/14/16-D robots).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .configuration_flow_vla import FlowVLAConfig
+
+
+def sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """(B,) in [0, 1] -> (B, dim) embedding of the flow time."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    angles = t[:, None].float() * 1000.0 * freqs[None]
+    return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ImageEncoder(nn.Module):
+    """(B, N_cam, 3, S, S) float in [0, 1] -> (B, N_cam * G * G, D) tokens, one conv net shared by the cameras."""
+
+    def __init__(self, cfg: FlowVLAConfig):
+        super().__init__()
+        d, g = cfg.d_model, cfg.image_grid
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GELU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),
+            nn.AdaptiveAvgPool2d(g), nn.Conv2d(128, d, 1),
+        )
+        self.camera_embedding = nn.Parameter(torch.zeros(len(cfg.cameras), 1, d))
+        self.grid_embedding = nn.Parameter(torch.randn(1, g * g, d) * 0.02)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        b, n = images.shape[:2]
+        x = self.net(images.flatten(0, 1) * 2.0 - 1.0)            # (B*N, D, G, G)
+        x = x.flatten(2).transpose(1, 2)                            # (B*N, G*G, D)
+        x = x.view(b, n, -1, x.shape[-1]) + self.camera_embedding + self.grid_embedding[:, None][0]
+        return x.flatten(1, 2)                                      # (B, N*G*G, D)
+
+
+class Attention(nn.Module):
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.out = nn.Linear(d, d)
+
+    def split(self, x: torch.Tensor) -> torch.Tensor:             # (B, T, D) -> (B, h, T, D/h)
+        b, t, d = x.shape
+        return x.view(b, t, self.heads, d // self.heads).transpose(1, 2)
+
+    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        k, v = self.kv(x).chunk(2, dim=-1)
+        return self.split(k), self.split(v)
+
+    def forward(self, x: torch.Tensor, extra_kv: tuple | None = None) -> torch.Tensor:
+        """x (B, T, D) attends to itself and, if given, to extra keys/values (B, h, P, D/h) first."""
+        q = self.split(self.q(x))
+        k, v = self.keys_values(x)
+        if extra_kv is not None:
+            k, v = torch.cat([extra_kv[0], k], dim=2), torch.cat([extra_kv[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v)               # (B, h, T, D/h): no mask needed, see module doc
+        return self.out(y.transpose(1, 2).flatten(2))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block; with ``extra_kv`` the queries also see the prefix."""
+
+    def __init__(self, d: int, heads: int, ff_mult: int):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn = Attention(d, heads)
+        self.mlp = nn.Sequential(nn.Linear(d, ff_mult * d), nn.GELU(), nn.Linear(ff_mult * d, d))
+
+    def forward(self, x: torch.Tensor, extra_kv: tuple | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), extra_kv)
+        return x + self.mlp(self.norm2(x))
+
+
+class FlowVLA(nn.Module):
+    """The low-level policy. Batches are dicts:
+      images     (B, N_cam, 3, S, S) float in [0, 1]
+      text       (B, text_dim)       sentence embedding of the command
+      state      (B, state_dim)      joint state (raw units)
+      actions    (B, H, action_dim)  target chunk (raw units), training only
+      action_valid (B, H) bool       False for steps past the episode end, training only
+    """
+
+    def __init__(self, cfg: FlowVLAConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.image_encoder = ImageEncoder(cfg)
+        self.text_proj = nn.Linear(cfg.text_dim, cfg.text_tokens * d)
+        self.state_proj = nn.Linear(2 * cfg.max_state_dim, d)       # values and their mask
+        self.prefix_type = nn.Parameter(torch.randn(3, d) * 0.02)  # image / text / state token types
+        self.prefix = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.prefix_layers))
+        self.prefix_norm = nn.LayerNorm(d)
+        self.action_in = nn.Linear(cfg.max_action_dim, d)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
+        self.action_pos = nn.Parameter(torch.randn(1, cfg.horizon, d) * 0.02)
+        self.expert = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.expert_layers))
+        self.action_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.max_action_dim))
+        # normalization statistics travel with the weights
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        mask = torch.zeros(cfg.max_action_dim, dtype=torch.bool)
+        mask[: cfg.action_dim] = True
+        self.register_buffer("action_mask", mask)                   # (A_max,) real action dims
+
+    # -- normalization -------------------------------------------------------------------------
+    def set_normalization(self, state_mean, state_std, action_mean, action_std) -> None:
+        for name, value in (("state_mean", state_mean), ("state_std", state_std),
+                            ("action_mean", action_mean), ("action_std", action_std)):
+            value = torch.as_tensor(value, dtype=torch.float32)
+            if name.endswith("std"):
+                value = value.clamp_min(1e-3)
+            getattr(self, name).copy_(value)
+
+    def _pad(self, x: torch.Tensor, size: int) -> torch.Tensor:
+        return F.pad(x, (0, size - x.shape[-1]))
+
+    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:   # (..., action_dim) -> (..., A_max)
+        return self._pad((a - self.action_mean) / self.action_std, self.cfg.max_action_dim)
+
+    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:  # (..., A_max) -> (..., action_dim)
+        return a[..., : self.cfg.action_dim] * self.action_std + self.action_mean
+
+    # -- prefix --------------------------------------------------------------------------------
+    def encode_prefix(self, batch: dict) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Run the prefix once; returns each expert layer's keys/values over it (the KV cache)."""
+        b = batch["state"].shape[0]
+        img = self.image_encoder(batch["images"]) + self.prefix_type[0]
+        txt = self.text_proj(batch["text"]).view(b, self.cfg.text_tokens, -1) + self.prefix_type[1]
+        state = (batch["state"] - self.state_mean) / self.state_std
+        state_mask = torch.ones_like(state)
+        st = self.state_proj(torch.cat([self._pad(state, self.cfg.max_state_dim),
+                                        self._pad(state_mask, self.cfg.max_state_dim)], dim=-1))
+        x = torch.cat([img, txt, (st + self.prefix_type[2])[:, None]], dim=1)  # (B, P, D)
+        for block in self.prefix:
+            x = block(x)
+        x = self.prefix_norm(x)
+        return [blk.attn.keys_values(blk.norm1(x)) for blk in self.expert]
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: list) -> torch.Tensor:
+        """x_t (B, H, A_max) noisy normalized actions, t (B,) -> predicted velocity (B, H, A_max)."""
+        h = self.action_in(x_t) + self.action_pos[:, : x_t.shape[1]]
+        h = h + self.time_mlp(sinusoidal(t, self.cfg.d_model))[:, None]
+        for block, kv in zip(self.expert, cache):
+            h = block(h, extra_kv=kv)
+        return self.action_out(h) * self.action_mask
+
+    # -- policy API ----------------------------------------------------------------------------
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """Flow-matching loss on a batch: (loss, {"loss": float})."""
+        a = self.normalize_actions(batch["actions"])                # (B, H, A_max)
+        b = a.shape[0]
+        noise = torch.randn_like(a)
+        # pi0 samples the flow time from a Beta leaning toward noise, kept inside (0.001, 1)
+        t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(a.device) * 0.999 + 0.001
+        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
+        target = noise - a
+        pred = self.velocity(x_t, t, self.encode_prefix(batch))
+        valid = batch.get("action_valid", torch.ones(a.shape[:2], dtype=torch.bool, device=a.device))
+        weight = valid[..., None].float() * self.action_mask.float()  # (B, H, A_max)
+        loss = ((pred - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
+        return loss, {"loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Sample a chunk: (B, H, action_dim) in raw units. Prefix computed once, then Euler steps."""
+        b = batch["state"].shape[0]
+        cache = self.encode_prefix(batch)
+        x = noise if noise is not None else torch.randn(b, self.cfg.horizon, self.cfg.max_action_dim)
+        x = x * self.action_mask
+        dt = -1.0 / self.cfg.num_steps
+        for i in range(self.cfg.num_steps):
+            t = torch.full((b,), 1.0 + i * dt)
+            x = x + dt * self.velocity(x, t, cache)
+        return self.unnormalize_actions(x)
+
+    def reset(self) -> None:
+        """No recurrent state: chunks depend only on the current observation."""

@@ -1,0 +1,98 @@
+"""The low-level flow-matching VLA: shapes, padding masks, blockwise attention, learning, checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hirobot_low.configuration_flow_vla import FlowVLAConfig
+from hirobot_low.modeling_flow_vla import FlowVLA
+
+SMALL = dict(d_model=64, n_heads=4, prefix_layers=2, expert_layers=2, image_size=32, image_grid=2, horizon=8)
+
+
+def batch(cfg: FlowVLAConfig, b: int = 3, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {"images": torch.rand(b, len(cfg.cameras), 3, cfg.image_size, cfg.image_size, generator=g),
+            "text": torch.randn(b, cfg.text_dim, generator=g),
+            "state": torch.randn(b, cfg.state_dim, generator=g),
+            "actions": torch.randn(b, cfg.horizon, cfg.action_dim, generator=g)}
+
+
+@pytest.mark.parametrize("action_dim, state_dim, cameras", [(7, 7, ("shoulder", "wrist")),
+                                                            (14, 14, ("base", "left_wrist", "right_wrist")),
+                                                            (16, 17, ("base", "left_wrist", "right_wrist"))])
+def test_chunk_shapes_for_every_embodiment(action_dim, state_dim, cameras):
+    cfg = FlowVLAConfig(action_dim=action_dim, state_dim=state_dim, cameras=cameras, **SMALL)
+    model = FlowVLA(cfg).eval()
+    chunk = model.predict_action_chunk(batch(cfg))
+    assert chunk.shape == (3, cfg.horizon, action_dim) and torch.isfinite(chunk).all()
+
+
+def test_padded_action_dims_are_masked_out():
+    cfg = FlowVLAConfig(**SMALL)
+    model = FlowVLA(cfg)
+    cache = model.encode_prefix(batch(cfg))
+    v = model.velocity(torch.randn(3, cfg.horizon, cfg.max_action_dim), torch.rand(3), cache)
+    assert torch.all(v[..., cfg.action_dim:] == 0) and v[..., : cfg.action_dim].abs().sum() > 0
+
+
+def test_prefix_does_not_see_actions_and_actions_see_the_prefix():
+    cfg = FlowVLAConfig(**SMALL)
+    model = FlowVLA(cfg).eval()
+    b = batch(cfg)
+    cache = model.encode_prefix(b)
+    x = torch.randn(3, cfg.horizon, cfg.max_action_dim)
+    t = torch.full((3,), 0.5)
+    base = model.velocity(x, t, cache)
+    # changing the noisy actions leaves the prefix cache untouched (it is computed without them) ...
+    again = model.encode_prefix(b)
+    assert all(torch.equal(k1, k2) and torch.equal(v1, v2) for (k1, v1), (k2, v2) in zip(cache, again))
+    # ... while changing the observation changes the predicted velocity, and so does one action token
+    other = dict(b, text=torch.randn(3, cfg.text_dim))
+    assert not torch.allclose(model.velocity(x, t, model.encode_prefix(other)), base)
+    x2 = x.clone()
+    x2[:, 0] += 1.0
+    moved = model.velocity(x2, t, cache)
+    assert not torch.allclose(moved[:, -1], base[:, -1])  # action tokens attend to each other
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="action_dim 20"):
+        FlowVLAConfig(action_dim=20)
+    with pytest.raises(ValueError, match="divisible"):
+        FlowVLAConfig(d_model=30, n_heads=4)
+    with pytest.raises(ValueError, match="unknown config field"):
+        FlowVLAConfig.from_dict({"not_a_field": 1})
+
+
+def test_flow_matching_loss_decreases_on_a_tiny_overfit_set():
+    torch.manual_seed(0)
+    cfg = FlowVLAConfig(**SMALL)
+    model = FlowVLA(cfg)
+    data = batch(cfg, b=4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    losses = []
+    for _ in range(150):
+        loss, _ = model(data)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.5 * first, (first, last)
+
+
+def test_normalization_round_trips_and_travels_with_the_weights(tmp_path):
+    cfg = FlowVLAConfig(**SMALL)
+    model = FlowVLA(cfg)
+    model.set_normalization(torch.arange(7.0), torch.full((7,), 2.0), torch.arange(7.0) * 0.1, torch.full((7,), 0.5))
+    a = torch.randn(2, cfg.horizon, 7)
+    assert torch.allclose(model.unnormalize_actions(model.normalize_actions(a)), a, atol=1e-6)
+    torch.save(model.state_dict(), tmp_path / "m.pt")
+    again = FlowVLA(FlowVLAConfig.from_dict(cfg.to_dict()))
+    again.load_state_dict(torch.load(tmp_path / "m.pt"))
+    noise = torch.randn(3, cfg.horizon, cfg.max_action_dim)
+    b = batch(cfg)
+    assert torch.equal(model.eval().predict_action_chunk(b, noise), again.eval().predict_action_chunk(b, noise))

@@ -96,3 +96,15 @@ def test_normalization_round_trips_and_travels_with_the_weights(tmp_path):
     noise = torch.randn(3, cfg.horizon, cfg.max_action_dim)
     b = batch(cfg)
     assert torch.equal(model.eval().predict_action_chunk(b, noise), again.eval().predict_action_chunk(b, noise))
+
+
+def test_sentence_encoder_loads_shipped_weights_and_knows_paraphrases():
+    from hirobot_low.text_encoder import shared_encoder
+
+    enc = shared_encoder()
+    v = enc(["pick up the cup", "grab the plastic cup", "go to the shelf",
+             "A man is eating food.", "A man is eating a piece of bread."])
+    assert v.shape == (5, 384) and torch.allclose(v.norm(dim=-1), torch.ones(5), atol=1e-5)
+    sim = v @ v.T
+    assert sim[0, 1] > sim[0, 2] + 0.2             # a paraphrase is closer than another skill
+    assert abs(sim[3, 4].item() - 0.755) < 0.03     # the published all-MiniLM-L6-v2 similarity of this pair

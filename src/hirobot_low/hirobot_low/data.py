@@ -1,0 +1,70 @@
+"""Training samples for the low-level policy from demonstration episodes.
+
+A sample is the observation at control step k of an episode (latest camera frames, joint state, the
+skill label of step k) and the next H executed actions, padded by repeating the last one (and marked
+invalid) past the episode's end.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from .configuration_flow_vla import FlowVLAConfig
+
+IMAGE_EVERY = 5  # episodes hold camera frames at 10 Hz for 50 Hz control
+
+
+def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, 3, size, size) uint8."""
+    out = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+    return out.transpose(0, 3, 1, 2).copy()
+
+
+def image_tensor(images: dict, cameras, size: int) -> torch.Tensor:
+    """Live images {camera: (H, W, 3) uint8} -> (1, N_cam, 3, S, S) float in [0, 1]."""
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise KeyError(f"no image from camera(s) {', '.join(missing)}")
+    frames = np.stack([resize_frames(images[c][None], size)[0] for c in cameras])
+    return torch.from_numpy(frames).float().div_(255.0)[None]
+
+
+class ChunkSamples(torch.utils.data.Dataset):
+    """Every control step of every episode as one sample; ``text_table`` maps labels to embeddings."""
+
+    def __init__(self, episodes: list, cfg: FlowVLAConfig, text_table: dict):
+        self.cfg = cfg
+        self.text_table = text_table
+        self.images, self.states, self.actions, self.labels, self.index = [], [], [], [], []
+        for e, ep in enumerate(episodes):
+            missing = [c for c in cfg.cameras if c not in ep.images]
+            if missing:
+                raise ValueError(f"episode {ep.name} has no camera(s) {missing}: wrong domain for this config?")
+            self.images.append(np.stack([resize_frames(ep.images[c], cfg.image_size) for c in cfg.cameras], axis=1))
+            self.states.append(ep.state[:, : cfg.state_dim].astype(np.float32))
+            self.actions.append(ep.action.astype(np.float32))
+            self.labels.append(ep.labels)
+            self.index += [(e, k) for k in range(ep.num_steps)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def statistics(self) -> dict:
+        states, actions = np.concatenate(self.states), np.concatenate(self.actions)
+        return {"state_mean": states.mean(0), "state_std": states.std(0), "action_mean": actions.mean(0),
+                "action_std": actions.std(0)}
+
+    def __getitem__(self, i: int) -> dict:
+        e, k = self.index[i]
+        acts = self.actions[e]
+        end = min(k + self.cfg.horizon, len(acts))
+        chunk = np.concatenate([acts[k:end], np.repeat(acts[end - 1:end], self.cfg.horizon - (end - k), axis=0)])
+        valid = np.arange(self.cfg.horizon) < end - k
+        frame = min(k // IMAGE_EVERY, len(self.images[e]) - 1)
+        return {"images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
+                "text": self.text_table[self.labels[e][k]],
+                "state": torch.from_numpy(self.states[e][k]),
+                "actions": torch.from_numpy(chunk),
+                "action_valid": torch.from_numpy(valid)}

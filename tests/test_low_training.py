@@ -1,0 +1,104 @@
+"""Low-level training end to end on real episodes: samples, DDP with 2 gloo processes, resume,
+checkpoints that reload bit-exactly and fail clearly when broken."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from hirobot_low.checkpoint import CheckpointError, load_policy, save_checkpoint
+from hirobot_low.configuration_flow_vla import FlowVLAConfig
+from hirobot_low.modeling_flow_vla import FlowVLA
+
+TINY = {"d_model": 32, "n_heads": 2, "prefix_layers": 1, "expert_layers": 1, "image_size": 32, "image_grid": 2,
+        "horizon": 10, "warmup_steps": 2}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from hirobot_sim.episodes import record_episode
+
+    root = tmp_path_factory.mktemp("demos")
+    for seed in (1, 2):
+        assert record_episode("table_bussing", seed, root)["success"]
+    return root
+
+
+def test_samples_pad_the_chunk_past_the_episode_end(demos):
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset
+
+    ep = DemoDataset(demos).episode(0)
+    cfg = FlowVLAConfig(**TINY)
+    data = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
+    last = data[len(data) - 1]
+    assert last["images"].shape == (2, 3, 32, 32) and last["actions"].shape == (10, 7)
+    assert last["action_valid"].tolist() == [True] + [False] * 9
+    assert torch.equal(last["actions"][-1], torch.from_numpy(ep.action[-1]))
+    first = data[0]
+    assert first["action_valid"].all() and torch.equal(first["actions"], torch.from_numpy(ep.action[:10]))
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def train(demos, out, steps, nproc=1):
+    # one machine: rendezvous and gloo on loopback
+    cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", "--master-addr=127.0.0.1",
+           f"--master-port={free_port()}"] if nproc > 1 else [sys.executable]
+    cmd += ["-m", "hirobot_low.train", "--domain", "table_bussing", "--demos", str(demos), "--out", str(out),
+            "--steps", str(steps), "--batch-size", "4", "--log-every", "1", "--save-every", "2",
+            "--threads", "1", "--config", json.dumps(TINY)]
+    env = dict(os.environ, GLOO_SOCKET_IFNAME="lo")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+
+
+def test_ddp_two_processes_train_and_resume(demos, tmp_path):
+    out = tmp_path / "ckpt"
+    result = train(demos, out, steps=2, nproc=2)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "2 process(es)" in result.stderr and "step 2/2" in result.stderr
+    model, meta = load_policy(out)
+    assert meta["step"] == 2 and meta["domain"] == "table_bussing" and meta["skills"]
+    again = train(demos, out, steps=4)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming from step 2" in again.stderr and "step 4/4" in again.stderr
+    log = (out / "train_log.csv").read_text().splitlines()
+    assert log[0] == "step,loss,lr,seconds" and len(log) == 5 and (out / "loss.png").is_file()
+
+
+def test_checkpoint_reloads_bit_exactly_and_broken_ones_fail_clearly(tmp_path):
+    cfg = FlowVLAConfig(**TINY)
+    model = FlowVLA(cfg).eval()
+    save_checkpoint(model, tmp_path / "ok", meta={"domain": "table_bussing"})
+    loaded, meta = load_policy(tmp_path / "ok")
+    assert meta == {"domain": "table_bussing"}
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+    with pytest.raises(CheckpointError, match="no low-level checkpoint"):
+        load_policy(tmp_path / "missing")
+    shutil.copytree(tmp_path / "ok", tmp_path / "mismatch")
+    doc = json.loads((tmp_path / "mismatch" / "config.json").read_text())
+    doc["config"]["expert_layers"] = 2
+    (tmp_path / "mismatch" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="does not match its config"):
+        load_policy(tmp_path / "mismatch")
+    shutil.copytree(tmp_path / "ok", tmp_path / "corrupt")
+    (tmp_path / "corrupt" / "model.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_policy(tmp_path / "corrupt")
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    save_checkpoint(model, tmp_path / "nan")
+    with pytest.raises(CheckpointError, match="NaN"):
+        load_policy(tmp_path / "nan")

@@ -138,6 +138,38 @@ def publish_raw(args) -> int:
     return 0
 
 
+def command(args) -> int:
+    """Publish one hirobot_msgs/Command (what the high level sends)."""
+    from hirobot_msgs.msg import Command
+
+    with ros_context():
+        node = rclpy.create_node("test_high_level")
+        pub = node.create_publisher(Command, "/hirobot/command", 10)
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        pub.publish(Command(seq=args.seq, skill=args.skill))
+        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=3))
+        node.destroy_node()
+    return 0
+
+
+def joint_state(args) -> int:
+    """Publish sensor_msgs/JointState with the given positions ('nan' allowed) at 50 Hz."""
+    from sensor_msgs.msg import JointState
+
+    with ros_context():
+        node = rclpy.create_node("test_joint_states")
+        pub = node.create_publisher(JointState, "/hirobot/joint_states", 10)
+        positions = [float(v) for v in args.positions.split(",")]
+        end = time.monotonic() + args.seconds
+        while time.monotonic() < end:
+            pub.publish(JointState(position=positions))
+            time.sleep(0.02)
+        node.destroy_node()
+    return 0
+
+
 def listen(args) -> int:
     with ros_context():
         node = rclpy.create_node("test_listener")
@@ -146,8 +178,12 @@ def listen(args) -> int:
 
         def on_raw(data: bytes):
             t = time.time_ns()
-            sha = digest_cdr(data, args.type)
-            out.write(json.dumps({"t": t, "sha": sha, "n": len(data)}) + "\n")
+            msg = deserialize_message(bytes(data), cls)
+            row = {"t": t, "sha": digest(msg), "n": len(data)}
+            if args.type == "hirobot_msgs/msg/ActionChunk":
+                row.update(horizon=msg.horizon, action_dim=msg.action_dim, size=len(msg.data), command=msg.command,
+                           finite=bool(np.isfinite(np.asarray(msg.data)).all()))
+            out.write(json.dumps(row) + "\n")
         qos = QoSProfile(depth=1000)
         if args.best_effort:
             qos.reliability = ReliabilityPolicy.BEST_EFFORT
@@ -177,6 +213,15 @@ def main(argv=None) -> int:
     p.add_argument("--wait", type=float, default=10.0)
     p.add_argument("payloads", nargs="+", help="hex of the string bytes | repeat:N:c | rawhex:<whole CDR>")
     p.set_defaults(func=publish_raw)
+    p = sub.add_parser("command")
+    p.add_argument("--skill", required=True)
+    p.add_argument("--seq", type=int, default=1)
+    p.add_argument("--wait", type=float, default=10.0)
+    p.set_defaults(func=command)
+    p = sub.add_parser("joint-state")
+    p.add_argument("--positions", required=True, help="comma-separated, e.g. 0,0,nan")
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.set_defaults(func=joint_state)
     p = sub.add_parser("listen")
     p.add_argument("--topic", required=True)
     p.add_argument("--type", required=True)

@@ -16,5 +16,9 @@ setup(
     maintainer_email="dev@hirobot.invalid",
     description="Low-level policy of Hi Robot: a pi0-style flow-matching VLA that turns images, a command and the joint state into action chunks.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            "low_level = hirobot_low.node:main",
+        ],
+    },
 )

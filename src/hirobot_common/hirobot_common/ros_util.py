@@ -113,7 +113,7 @@ def spin_node(node_factory: Callable[[], Node], args=None) -> int:
     with ros_context(args):
         try:
             node = node_factory()
-        except (ValueError, LookupError, FileNotFoundError) as exc:  # bad parameters or files: say why
+        except (ValueError, LookupError, FileNotFoundError) as exc:  # bad parameters or files (checkpoints): say why
             print(f"[error] {exc}", flush=True)
             return 2
         try:

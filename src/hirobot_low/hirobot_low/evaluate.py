@@ -1,0 +1,113 @@
+"""Closed-loop skill evaluation of the low-level policy with an oracle high level.
+
+For held-out seeds (layouts never seen in training: training uses seeds 0..N-1, evaluation 1000+), the
+scripted task plan issues each atomic command in turn, like the paper's "expert human" high level;
+the policy executes it (a chunk every 0.2 s, receding horizon) until the skill's goal holds or its time
+runs out, then the next command follows. Reports per-skill success and whole-task progress.
+
+  python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+
+import numpy as np
+
+from hirobot_sim.expert import plan
+from hirobot_sim.tasks import make_task, score_world, tasks_for
+from hirobot_sim.world import CONTROL_HZ, World
+
+from .policy import LowLevelRunner
+
+REPLAN_EVERY = 10           # control steps executed from each chunk (0.2 s at 50 Hz)
+TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 8.0, "home": 3.0}
+
+
+def skill_done(world: World, step: tuple) -> bool:
+    kind = step[1]
+    if kind == "pick":
+        return step[2] in world.held
+    if kind == "place":
+        obj, dest = step[2], step[3]
+        return obj not in world.held and (world.in_container(obj, dest) if obj != "basket" else world.in_container("basket", dest))
+    if kind == "drive":
+        x, y, yaw = step[2]
+        bx, by, byaw = world.base_pose()
+        return np.hypot(bx - x, by - y) < 0.05 and abs(np.angle(np.exp(1j * (byaw - yaw)))) < 0.1
+    return False  # home: runs its time
+
+
+def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None) -> dict:
+    world = World(domain, seed)
+    names = tasks_for(world.layout)
+    task = task or names[seed % len(names)]
+    spec = make_task(world.layout, task)
+    skills = []
+    for step in plan(world, spec):
+        label, kind = step[0], step[1]
+        steps_left = int(TIME_LIMIT[kind] * CONTROL_HZ)
+        done = False
+        while steps_left > 0 and not done:
+            actions, _ = runner.chunk(world.images(), world.state(), label)
+            for a in actions[:REPLAN_EVERY]:
+                world.step(np.clip(a, *world.action_limits()))
+                steps_left -= 1
+                if skill_done(world, step):
+                    done = True
+                    break
+        if kind == "home":
+            done = True
+        skills.append({"label": label, "kind": kind, "success": bool(done)})
+    result = score_world(spec, world)
+    world.close()
+    return {"seed": seed, "task": task, "progress": result.progress, "violations": len(result.violations),
+            "skills": skills}
+
+
+def summarize(episodes: list) -> dict:
+    per_kind = collections.defaultdict(lambda: [0, 0])
+    per_label = collections.defaultdict(lambda: [0, 0])
+    for ep in episodes:
+        for s in ep["skills"]:
+            if s["kind"] == "home":
+                continue
+            per_kind[s["kind"]][0] += s["success"]
+            per_kind[s["kind"]][1] += 1
+            generic = " ".join(s["label"].split()[:2] + s["label"].split()[-2:]) if s["kind"] == "place" else s["label"].rsplit(" ", 1)[-1]
+            per_label[f"{s['kind']}: {generic}"][0] += s["success"]
+            per_label[f"{s['kind']}: {generic}"][1] += 1
+    return {"task_progress": float(np.mean([e["progress"] for e in episodes])),
+            "violations": int(sum(e["violations"] for e in episodes)),
+            "per_skill_kind": {k: v[0] / v[1] for k, v in per_kind.items()},
+            "per_skill": {k: f"{v[0]}/{v[1]}" for k, v in sorted(per_label.items())}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--domain", required=True)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=1000)
+    ap.add_argument("--out", help="write per-episode results and the summary as JSON here")
+    args = ap.parse_args(argv)
+    runner = LowLevelRunner(args.checkpoint)
+    episodes = []
+    for i, seed in enumerate(range(args.first_seed, args.first_seed + args.episodes)):
+        episodes.append(run_episode(runner, args.domain, seed))
+        ok = sum(s["success"] for s in episodes[-1]["skills"])
+        print(f"[{i + 1}/{args.episodes}] seed {seed} {episodes[-1]['task']}: progress {episodes[-1]['progress']:.2f}, "
+              f"skills {ok}/{len(episodes[-1]['skills'])}", file=sys.stderr, flush=True)
+    summary = summarize(episodes)
+    print(json.dumps(summary, indent=2))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"summary": summary, "episodes": episodes}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

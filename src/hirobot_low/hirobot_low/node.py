@@ -1,0 +1,112 @@
+"""The low-level node: cameras + joint state + the current Command -> ActionChunk at ``rate`` Hz.
+
+Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/joint_states and
+/hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
+A new command triggers an inference at once. Missing cameras, odd image sizes or encodings and
+NaN states are logged and skipped; the node keeps running. Logs chunk latency p50/p95 every 10 s.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, JointState
+
+from hirobot_common import topics
+from hirobot_common.ros_util import safe_subscription, spin_node
+from hirobot_msgs.msg import ActionChunk, Command
+
+from .policy import LowLevelRunner
+
+CONTROL_PERIOD = 0.02  # the robot bridge executes chunks at 50 Hz
+
+
+class LowLevelNode(Node):
+    def __init__(self):
+        super().__init__("low_level")
+        self.declare_parameter("checkpoint", "checkpoints/low_table_bussing")
+        self.declare_parameter("rate", 10.0)
+        self.declare_parameter("threads", 1)
+        self.declare_parameter("max_image_age", 0.5)
+        p = self.get_parameter
+        self.runner = LowLevelRunner(p("checkpoint").value, threads=int(p("threads").value))
+        self.max_image_age = float(p("max_image_age").value)
+        self.images: dict[str, tuple[float, np.ndarray]] = {}
+        self.state: tuple | None = None
+        self.command: Command | None = None
+        self.latencies: list[float] = []
+        self._last_warn: dict[str, float] = {}
+        sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for cam in self.runner.cfg.cameras:
+            safe_subscription(self, Image, topics.camera(cam), lambda m, c=cam: self.on_image(c, m), sensor)
+        safe_subscription(self, JointState, topics.JOINT_STATES, self.on_state, sensor)
+        safe_subscription(self, Command, topics.COMMAND, self.on_command, 10)
+        self.pub = self.create_publisher(ActionChunk, topics.ACTION_CHUNK, 5)
+        self.create_timer(1.0 / float(p("rate").value), self.infer)
+        self.create_timer(10.0, self.report)
+        self.get_logger().info(f"low level ready: {p('checkpoint').value} ({', '.join(self.runner.cfg.cameras)})")
+
+    def warn(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_warn.get(key, -1e9) > 2.0:
+            self._last_warn[key] = now
+            self.get_logger().warning(text)
+
+    def on_image(self, cam: str, msg: Image) -> None:
+        if msg.encoding not in ("rgb8", "bgr8") or msg.height * msg.width * 3 != len(msg.data):
+            self.warn(f"img{cam}", f"ignored a {msg.width}x{msg.height} {msg.encoding} image from {cam}: need rgb8/bgr8")
+            return
+        img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
+        self.images[cam] = (time.monotonic(), img[..., ::-1] if msg.encoding == "bgr8" else img)
+
+    def on_state(self, msg: JointState) -> None:
+        self.state = (msg.header.stamp, np.asarray(msg.position, np.float32))
+
+    def on_command(self, msg: Command) -> None:
+        changed = self.command is None or msg.skill != self.command.skill
+        self.command = msg
+        if changed:
+            self.infer()  # a new command is acted on now, not at the next tick
+
+    def infer(self) -> None:
+        if self.command is None or self.state is None or not self.command.skill:
+            return
+        now = time.monotonic()
+        stale = [c for c in self.runner.cfg.cameras if c not in self.images or now - self.images[c][0] > self.max_image_age]
+        if stale:
+            self.warn("cam", f"no recent image from {', '.join(stale)}: no chunk")
+            return
+        stamp, state = self.state
+        try:
+            actions, seconds = self.runner.chunk({c: self.images[c][1] for c in self.runner.cfg.cameras}, state,
+                                                 self.command.skill)
+        except (ValueError, KeyError) as exc:
+            self.warn("input", f"no chunk: {exc}")
+            return
+        if not np.isfinite(actions).all():
+            self.warn("nan", "the policy produced NaN actions: chunk dropped")
+            return
+        msg = ActionChunk(horizon=actions.shape[0], action_dim=actions.shape[1], control_period=CONTROL_PERIOD,
+                          data=actions.astype(np.float32).ravel().tolist(), command_seq=self.command.seq,
+                          command=self.command.skill)
+        msg.header.stamp = stamp
+        self.pub.publish(msg)
+        self.latencies.append(seconds)
+
+    def report(self) -> None:
+        if self.latencies:
+            lat = np.array(self.latencies) * 1000
+            self.get_logger().info(f"{len(lat)} chunks in 10 s, latency p50 {np.percentile(lat, 50):.1f} ms, "
+                                   f"p95 {np.percentile(lat, 95):.1f} ms")
+            self.latencies = []
+
+
+def main(args=None):
+    return spin_node(LowLevelNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,81 @@
+"""The low-level node in its own process, fed by the real robot bridge's cameras and joint states."""
+
+from __future__ import annotations
+
+import json
+import time
+
+from conftest import peer
+from hirobot_bringup.launcher import executable_path
+from hirobot_low.checkpoint import save_checkpoint
+from hirobot_low.configuration_flow_vla import FlowVLAConfig
+from hirobot_low.modeling_flow_vla import FlowVLA
+from test_low_training import TINY
+
+BRIDGE = [executable_path("hirobot_sim", "robot_bridge"), "--ros-args", "-p", "domain:=table_bussing"]
+
+
+def rows(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def test_node_publishes_chunks_for_real_images_and_switches_command(spawn, tmp_path):
+    ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
+    spawn(BRIDGE, "bridge").wait_for("episode: table_bussing")
+    low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}"], "low")
+    low.wait_for("low level ready")
+    out = tmp_path / "chunks.jsonl"
+    spawn(peer("listen", "--topic", "/hirobot/action_chunk", "--type", "hirobot_msgs/msg/ActionChunk",
+               "--out", out), "listener").wait_for("READY")
+    assert spawn(peer("command", "--skill", "pick up the red plastic cup")).wait(30) == 0
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and len(rows(out)) < 5:
+        time.sleep(0.1)
+    got = rows(out)
+    assert len(got) >= 5, low.text()
+    assert all(r["horizon"] == 10 and r["action_dim"] == 7 and r["size"] == 70 and r["finite"] for r in got)
+    assert {r["command"] for r in got} == {"pick up the red plastic cup"}
+    assert spawn(peer("command", "--skill", "go back to home position", "--seq", "2")).wait(30) == 0
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and rows(out)[-1]["command"] != "go back to home position":
+        time.sleep(0.05)
+    assert rows(out)[-1]["command"] == "go back to home position"
+
+
+def test_node_refuses_a_missing_checkpoint(tmp_path):
+    import subprocess
+
+    result = subprocess.run([str(executable_path("hirobot_low", "low_level")), "--ros-args", "-p",
+                             f"checkpoint:={tmp_path / 'nope'}"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "no low-level checkpoint at" in result.stdout + result.stderr
+
+
+def test_node_survives_without_cameras_and_with_bad_states(spawn, tmp_path):
+    ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
+    low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}"], "low")
+    low.wait_for("low level ready")
+    spawn(peer("joint-state", "--positions", ",".join(["0"] * 7), "--seconds", "20"))
+    assert spawn(peer("command", "--skill", "pick up the cup")).wait(30) == 0
+    low.wait_for("no recent image from shoulder, wrist: no chunk", timeout=20)
+    assert low.popen.poll() is None
+
+
+def test_runner_refuses_nan_and_short_states(tmp_path):
+    import numpy as np
+    import pytest
+
+    from hirobot_low.policy import LowLevelRunner
+
+    ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
+    runner = LowLevelRunner(str(ckpt))
+    images = {c: np.zeros((224, 224, 3), np.uint8) for c in ("shoulder", "wrist")}
+    actions, _ = runner.chunk(images, np.zeros(7), "pick up the cup")
+    assert actions.shape == (10, 7)
+    with pytest.raises(ValueError, match="NaN"):
+        runner.chunk(images, np.array([0, 0, np.nan, 0, 0, 0, 0]), "pick up the cup")
+    with pytest.raises(ValueError, match="has 3 values"):
+        runner.chunk(images, np.zeros(3), "pick up the cup")
+    with pytest.raises(KeyError, match="wrist"):
+        runner.chunk({"shoulder": images["shoulder"]}, np.zeros(7), "pick up the cup")
+    odd = {c: np.zeros((120, 160, 3), np.uint8) for c in ("shoulder", "wrist")}  # another camera size: resized
+    assert runner.chunk(odd, np.zeros(7), "pick up the cup")[0].shape == (10, 7)

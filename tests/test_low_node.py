@@ -79,3 +79,17 @@ def test_runner_refuses_nan_and_short_states(tmp_path):
         runner.chunk({"shoulder": images["shoulder"]}, np.zeros(7), "pick up the cup")
     odd = {c: np.zeros((120, 160, 3), np.uint8) for c in ("shoulder", "wrist")}  # another camera size: resized
     assert runner.chunk(odd, np.zeros(7), "pick up the cup")[0].shape == (10, 7)
+
+
+def test_closed_loop_evaluation_runs_and_scores(tmp_path):
+    from hirobot_low.evaluate import run_episode, summarize
+    from hirobot_low.policy import LowLevelRunner
+
+    runner = LowLevelRunner(str(save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")))
+    ep = run_episode(runner, "table_bussing", 1000, task="only_trash", time_scale=0.1)
+    kinds = [s["kind"] for s in ep["skills"]]
+    assert kinds[0] == "pick" and kinds[-1] == "home" and 0.0 <= ep["progress"] <= 1.0
+    # an untrained policy does not pick anything up: the scorer must say so
+    assert not ep["skills"][0]["success"] and ep["progress"] == 0.0
+    summary = summarize([ep])
+    assert summary["per_skill_kind"]["pick"] == 0.0 and summary["task_progress"] == 0.0

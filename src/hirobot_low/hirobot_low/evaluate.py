@@ -41,7 +41,9 @@ def skill_done(world: World, step: tuple) -> bool:
     return False  # home: runs its time
 
 
-def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None) -> dict:
+def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
+                time_scale: float = 1.0) -> dict:
+    """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit."""
     world = World(domain, seed)
     names = tasks_for(world.layout)
     task = task or names[seed % len(names)]
@@ -49,7 +51,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
     skills = []
     for step in plan(world, spec):
         label, kind = step[0], step[1]
-        steps_left = int(TIME_LIMIT[kind] * CONTROL_HZ)
+        steps_left = max(1, int(TIME_LIMIT[kind] * time_scale * CONTROL_HZ))
         done = False
         while steps_left > 0 and not done:
             actions, _ = runner.chunk(world.images(), world.state(), label)

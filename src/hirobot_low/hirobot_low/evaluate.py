@@ -63,7 +63,11 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
                     break
         if kind == "home":
             done = True
-        skills.append({"label": label, "kind": kind, "success": bool(done)})
+        what = label
+        if kind in ("pick", "place"):
+            what = "basket" if step[2] == "basket" else world.layout.object(step[2]).kind
+            what = what if kind == "pick" else f"{what} -> {step[3].replace('_', ' ')}"
+        skills.append({"label": label, "kind": kind, "what": what, "success": bool(done)})
     result = score_world(spec, world)
     world.close()
     return {"seed": seed, "task": task, "progress": result.progress, "violations": len(result.violations),
@@ -79,9 +83,8 @@ def summarize(episodes: list) -> dict:
                 continue
             per_kind[s["kind"]][0] += s["success"]
             per_kind[s["kind"]][1] += 1
-            generic = " ".join(s["label"].split()[:2] + s["label"].split()[-2:]) if s["kind"] == "place" else s["label"].rsplit(" ", 1)[-1]
-            per_label[f"{s['kind']}: {generic}"][0] += s["success"]
-            per_label[f"{s['kind']}: {generic}"][1] += 1
+            per_label[f"{s['kind']}: {s['what']}"][0] += s["success"]
+            per_label[f"{s['kind']}: {s['what']}"][1] += 1
     return {"task_progress": float(np.mean([e["progress"] for e in episodes])),
             "violations": int(sum(e["violations"] for e in episodes)),
             "per_skill_kind": {k: v[0] / v[1] for k, v in per_kind.items()},

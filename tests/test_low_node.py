@@ -91,5 +91,6 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert kinds[0] == "pick" and kinds[-1] == "home" and 0.0 <= ep["progress"] <= 1.0
     # an untrained policy does not pick anything up: the scorer must say so
     assert not ep["skills"][0]["success"] and ep["progress"] == 0.0
+    assert ep["skills"][1]["kind"] == "place" and ep["skills"][1].get("skipped")  # nothing held, nothing placed
     summary = summarize([ep])
     assert summary["per_skill_kind"]["pick"] == 0.0 and summary["task_progress"] == 0.0

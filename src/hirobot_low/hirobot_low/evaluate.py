@@ -25,6 +25,7 @@ from .policy import LowLevelRunner
 
 REPLAN_EVERY = 10           # control steps executed from each chunk (0.2 s at 50 Hz)
 TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 8.0, "home": 3.0}
+PICK_ATTEMPTS = 2
 
 
 def skill_done(world: World, step: tuple) -> bool:
@@ -41,6 +42,29 @@ def skill_done(world: World, step: tuple) -> bool:
     return False  # home: runs its time
 
 
+def _what(world: World, step: tuple) -> str:
+    """What a skill is about, for the per-skill table: the object kind, and where it goes."""
+    kind = step[1]
+    if kind not in ("pick", "place"):
+        return step[0]
+    what = "basket" if step[2] == "basket" else world.layout.object(step[2]).kind
+    return what if kind == "pick" else f"{what} -> {step[3].replace('_', ' ')}"
+
+
+def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: float) -> bool:
+    """Let the policy act on one command until its goal holds or its time is up."""
+    steps_left = max(1, int(TIME_LIMIT[step[1]] * time_scale * CONTROL_HZ))
+    low, high = world.action_limits()
+    while steps_left > 0:
+        actions, _ = runner.chunk(world.images(), world.state(), step[0])
+        for a in actions[:REPLAN_EVERY]:
+            world.step(np.clip(a, low, high))
+            steps_left -= 1
+            if skill_done(world, step):
+                return True
+    return False
+
+
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
                 time_scale: float = 1.0) -> dict:
     """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit."""
@@ -49,25 +73,20 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
     task = task or names[seed % len(names)]
     spec = make_task(world.layout, task)
     skills = []
+    failed_pick = None
     for step in plan(world, spec):
         label, kind = step[0], step[1]
-        steps_left = max(1, int(TIME_LIMIT[kind] * time_scale * CONTROL_HZ))
-        done = False
-        while steps_left > 0 and not done:
-            actions, _ = runner.chunk(world.images(), world.state(), label)
-            for a in actions[:REPLAN_EVERY]:
-                world.step(np.clip(a, *world.action_limits()))
-                steps_left -= 1
-                if skill_done(world, step):
-                    done = True
-                    break
-        if kind == "home":
-            done = True
-        what = label
-        if kind in ("pick", "place"):
-            what = "basket" if step[2] == "basket" else world.layout.object(step[2]).kind
-            what = what if kind == "pick" else f"{what} -> {step[3].replace('_', ' ')}"
-        skills.append({"label": label, "kind": kind, "what": what, "success": bool(done)})
+        if kind == "place" and step[2] == failed_pick:
+            skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": False, "skipped": True})
+            continue
+        # like a person commanding the robot, the oracle repeats a pick that did not take
+        for _ in range(PICK_ATTEMPTS if kind == "pick" else 1):
+            done = _execute(runner, world, step, time_scale)
+            if done:
+                break
+        done = done or kind == "home"
+        failed_pick = step[2] if kind == "pick" and not done else None
+        skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": bool(done)})
     result = score_world(spec, world)
     world.close()
     return {"seed": seed, "task": task, "progress": result.progress, "violations": len(result.violations),

@@ -1,6 +1,7 @@
 # Source this to work in the built hirobot workspace: venv, ROS 2 environment, Fast DDS profile.
 _hirobot_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ -f "$_hirobot_root/install/setup.bash" ] || { echo "hirobot: not built yet, run scripts/setup" >&2; return 1 2>/dev/null || exit 1; }
+export HIROBOT_ROOT="$_hirobot_root"   # relative checkpoint paths resolve against it
 export VIRTUAL_ENV="$_hirobot_root/.venv"
 export PATH="$VIRTUAL_ENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"

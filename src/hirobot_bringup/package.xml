@@ -12,6 +12,7 @@
   <exec_depend>hirobot_common</exec_depend>
   <exec_depend>hirobot_msgs</exec_depend>
   <exec_depend>hirobot_sim</exec_depend>
+  <exec_depend>hirobot_low</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>python3-yaml</exec_depend>

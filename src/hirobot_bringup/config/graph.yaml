@@ -11,6 +11,10 @@ nodes:
     package: hirobot_sim
     executable: robot_bridge
     required: true
+  - name: low_level
+    package: hirobot_low
+    executable: low_level
+    enabled: false          # until the domain's checkpoint has been trained (issue 4)
   - name: console
     package: hirobot_bringup
     executable: console

@@ -8,6 +8,13 @@ robot_bridge:
     status_rate: 2.0
     chunk_timeout: 0.5        # seconds with nothing to play before holding position
 
+low_level:
+  ros__parameters:
+    checkpoint: checkpoints/low_table_bussing   # relative paths resolve against the repo (HIROBOT_ROOT)
+    rate: 10.0                # chunks per second
+    threads: 1                # torch threads
+    max_image_age: 0.5        # seconds; older camera frames count as missing
+
 console:
   ros__parameters: {}
 

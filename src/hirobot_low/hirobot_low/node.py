@@ -8,6 +8,8 @@ NaN states are logged and skipped; the node keeps running. Logs chunk latency p5
 
 from __future__ import annotations
 
+import os
+import pathlib
 import time
 
 import numpy as np
@@ -32,7 +34,10 @@ class LowLevelNode(Node):
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 0.5)
         p = self.get_parameter
-        self.runner = LowLevelRunner(p("checkpoint").value, threads=int(p("threads").value))
+        checkpoint = pathlib.Path(p("checkpoint").value)
+        if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
+            checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint  # the checkpoints shipped in the repo
+        self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None
@@ -47,7 +52,7 @@ class LowLevelNode(Node):
         self.pub = self.create_publisher(ActionChunk, topics.ACTION_CHUNK, 5)
         self.create_timer(1.0 / float(p("rate").value), self.infer)
         self.create_timer(10.0, self.report)
-        self.get_logger().info(f"low level ready: {p('checkpoint').value} ({', '.join(self.runner.cfg.cameras)})")
+        self.get_logger().info(f"low level ready: {checkpoint} ({', '.join(self.runner.cfg.cameras)})")
 
     def warn(self, key: str, text: str) -> None:
         now = time.monotonic()

@@ -11,24 +11,19 @@ from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import TaskSpec
 
 
-class _W:
-    def __init__(self, layout):
-        self.layout, self.domain = layout, layout.domain
-
-
 @pytest.mark.parametrize("domain", DOMAINS)
 def test_every_label_is_the_oracles_next_command(domain):
     gen = Generator(seed=1)
     checked = 0
     for seed in range(5):
         layout = sample_layout(domain, seed)
-        labels = [s[0] for s in plan(_W(layout), TaskSpec.from_dict(gen.examples(layout, [])[0].task))]
+        labels = [s[0] for s in plan(layout, TaskSpec.from_dict(gen.examples(layout, [])[0].task))]
         for done_k in range(len(labels)):
             for ex in gen.examples(layout, labels[:done_k]):
                 if not ex.task:
                     assert ex.command == "go back to home position"
                     continue
-                oracle = [s[0] for s in plan(_W(layout), TaskSpec.from_dict(ex.task))]
+                oracle = [s[0] for s in plan(layout, TaskSpec.from_dict(ex.task))]
                 expected = next((lab for lab in oracle if lab not in labels[:done_k]), "go back to home position")
                 assert ex.command == expected, ex
                 checked += 1

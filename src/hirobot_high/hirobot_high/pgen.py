@@ -113,7 +113,7 @@ class Generator:
     def _next_command(self, layout: Layout, spec: TaskSpec, done: list) -> str:
         from hirobot_sim.expert import plan
 
-        labels = [s[0] for s in plan(_PlanWorld(layout), spec)]
+        labels = [s[0] for s in plan(layout, spec)]
         for label in labels:
             if label not in done:
                 return label
@@ -170,11 +170,3 @@ class Generator:
         out.append(Example(layout.domain, layout.seed, [], text, "Ok, I'll stop here.", "go back to home position",
                            "stop", "confirmation", fam, {}))
         return out
-
-
-class _PlanWorld:
-    """What the oracle planner reads of a world, from the layout alone (no simulation needed)."""
-
-    def __init__(self, layout: Layout):
-        self.layout = layout
-        self.domain = layout.domain

@@ -74,7 +74,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
     spec = make_task(world.layout, task)
     skills = []
     failed_pick = None
-    for step in plan(world, spec):
+    for step in plan(world.layout, spec):
         label, kind = step[0], step[1]
         if kind == "place" and step[2] == failed_pick:
             skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": False, "skipped": True})

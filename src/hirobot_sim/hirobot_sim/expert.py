@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .scene import ARM_JOINTS
+from .scene import ARM_JOINTS, Layout
 from .tasks import TaskSpec
 from .world import CONTROL_HZ, World
 
@@ -257,18 +257,18 @@ def home_configuration_now(world: World, arm: int) -> np.ndarray:
 
 
 # --- whole tasks ---------------------------------------------------------------------------------
-def pick_label(world: World, obj_id: str) -> str:
-    o = world.layout.object(obj_id)
-    if world.domain == "sandwich" and o.kind == "bread":
+def pick_label(layout: Layout, obj_id: str) -> str:
+    o = layout.object(obj_id)
+    if layout.domain == "sandwich" and o.kind == "bread":
         return "pick up one slice of bread"
-    return f"pick up the {o.kind}" if world.domain != "table_bussing" else f"pick up the {o.color} {o.kind}"
+    return f"pick up the {o.kind}" if layout.domain != "table_bussing" else f"pick up the {o.color} {o.kind}"
 
 
-def place_label(world: World, obj_id: str, dest: str, first_bread: bool = True) -> str:
-    o = world.layout.object(obj_id)
-    if world.domain == "table_bussing":
+def place_label(layout: Layout, obj_id: str, dest: str, first_bread: bool = True) -> str:
+    o = layout.object(obj_id)
+    if layout.domain == "table_bussing":
         return f"put the {o.kind} in the {'trash bin' if dest == 'trash_bin' else 'bussing box'}"
-    if world.domain == "sandwich":
+    if layout.domain == "sandwich":
         if o.kind == "bread":
             return "put the bread on the cutting board" if first_bread else "put the bread on top"
         return f"put the {o.kind} on the bread"
@@ -280,10 +280,11 @@ SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 
 
-def plan(world: World, spec: TaskSpec) -> list[tuple]:
-    """The oracle's skill sequence for a task: [(label, kind, args...)], kinds pick/place/drive/home."""
+def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
+    """The oracle's skill sequence for a task: [(label, kind, args...)], kinds pick/place/drive/home.
+    Needs only the layout, so language generation can plan without a simulation."""
     steps = []
-    if world.domain == "grocery":
+    if layout.domain == "grocery":
         steps.append(("go to the shelf", "drive", SHELF_STOP))
     first_bread = True
     for obj_id, dest in spec.targets.items():
@@ -292,9 +293,9 @@ def plan(world: World, spec: TaskSpec) -> list[tuple]:
             steps.append(("pick up the basket", "pick", obj_id))
             steps.append(("put the basket on the table", "place", obj_id, dest))
             continue
-        steps.append((pick_label(world, obj_id), "pick", obj_id))
-        steps.append((place_label(world, obj_id, dest, first_bread), "place", obj_id, dest))
-        if world.layout.object(obj_id).kind == "bread":
+        steps.append((pick_label(layout, obj_id), "pick", obj_id))
+        steps.append((place_label(layout, obj_id, dest, first_bread), "place", obj_id, dest))
+        if layout.object(obj_id).kind == "bread":
             first_bread = False
     steps.append(("go back to home position", "home"))
     return steps
@@ -347,7 +348,7 @@ def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_pro
     """Run the oracle plan to the end, retrying a failed grasp once. Returns the expert (segments)."""
     expert = Expert(world, rng, on_step, primitive_prob)
     stack: list = []
-    for step in plan(world, spec):
+    for step in plan(world.layout, spec):
         if not run_step(expert, step, spec, stack) and step[1] == "pick":
             run_step(expert, step, spec, stack)
     return expert

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from rosbags.rosbag2 import Reader as RosbagsReader
+from rosbags.rosbag2 import Reader as RosbagsReader, ReaderError
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 
 from conftest import run_hirobot
@@ -81,7 +81,7 @@ def test_bag_reads_back_message_for_message_in_rosbags_and_mcap_ros2(tmp_path, c
     kind_of = {TOPICS[k][0]: k for k in KINDS}
     with RosbagsReader(bag) as reader:
         assert {c.topic: c.msgcount for c in reader.connections} == {TOPICS[k][0]: 30 for k in KINDS}
-        for conn, stamp, raw in reader.messages():
+        for conn, _, raw in reader.messages():
             k = kind_of[conn.topic]
             got, want = store.deserialize_cdr(raw, conn.msgtype), make_message(k, seen[k])
             if k == "chatter":
@@ -121,7 +121,7 @@ def test_killed_recording_keeps_every_flushed_message_and_reindex_repairs_it(tmp
     for i in range(50, 60):  # buffered, never flushed: what a SIGKILL now loses
         w.write("/test/chatter", serialize_message(make_message("chatter", i)), T0 + i)
     # no close(): the process "dies" here
-    with pytest.raises(Exception):
+    with pytest.raises(ReaderError):  # no summary, no footer: readers that need them refuse it
         with RosbagsReader(bag) as reader:
             list(reader.messages())
     assert yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["message_count"] == 50

@@ -8,14 +8,13 @@ import pathlib
 import re
 import signal
 import statistics
-import sys
 import time
 
 import psutil
 import pytest
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
-from rosbags.rosbag2 import Reader as RosbagsReader
+from rosbags.rosbag2 import Reader as RosbagsReader, ReaderError
 
 from conftest import hirobot, peer, run_hirobot
 from hirobot_bringup.launcher import executable_path, shm_files
@@ -133,7 +132,7 @@ def test_sigkill_during_recording_loses_nothing_already_flushed(spawn, tmp_path)
     sent = {int(i): int(t) for i, t in re.findall(r"SENT (\d+) (\d+)", pub.text())}
     # everything received more than a flush period (plus delivery slack) before the kill is on disk
     must_have = max(i for i, t in sent.items() if t < kill_ns - 0.2e9 - 0.3e9)
-    with pytest.raises(Exception):
+    with pytest.raises(ReaderError):  # no summary, no footer: readers that need them refuse it
         with RosbagsReader(bag) as reader:
             list(reader.messages())
     result = run_hirobot("bag", "reindex", str(bag))

@@ -135,7 +135,6 @@ def cmd_bag_record(args) -> int:
 
 
 def cmd_bag_play(args) -> int:
-    import rclpy
 
     from hirobot_common.ros_util import ros_context
 

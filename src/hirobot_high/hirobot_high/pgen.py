@@ -14,7 +14,6 @@ from __future__ import annotations
 import random
 from dataclasses import asdict, dataclass, field
 
-from hirobot_sim.catalog import COLOR_FAMILIES
 from hirobot_sim.scene import Layout
 from hirobot_sim.tasks import TaskSpec, make_task
 

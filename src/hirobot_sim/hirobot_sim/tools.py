@@ -102,7 +102,7 @@ def snapshot(out: str, seed: int = 0) -> list:
         spec = make_task(world.layout, tasks_for(world.layout)[0])
         grabbed = []
 
-        def on_step(action, label):
+        def on_step(action, label, world=world, grabbed=grabbed):
             if not grabbed and label.startswith("put") and world.held.count(None) < len(world.held):
                 grabbed.append(np.concatenate([world.render(c) for c in world.layout.cameras], axis=1))
         run_task(world, spec, on_step=on_step, primitive_prob=0.0)

@@ -88,7 +88,7 @@ class World:
 
     def action_limits(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = [], []
-        for k, p in enumerate(self.arms):
+        for p in self.arms:
             rng = self.model.jnt_range[[self.model.joint(f"{p}j{i}").id for i in range(1, ARM_JOINTS + 1)]]
             lo += list(rng[:, 0]) + [0.0]
             hi += list(rng[:, 1]) + [1.0]

@@ -9,7 +9,7 @@ from typing import Iterable, Iterator
 
 import yaml
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
 from .writer import BagWriter

@@ -211,11 +211,14 @@ class DemoDataset:
                            state=z["state"], action=z["action"], labels=meta["labels"], segments=meta["segments"])
         ep = load_episode(path)
         self.cache_dir.mkdir(exist_ok=True)
-        for old in self.cache_dir.glob(f"{path.name}-*.npz"):
-            old.unlink()
+        for old in self.cache_dir.glob(f"{path.name}-*.npz"):  # caches of an earlier version of this bag
+            if old.name != key:
+                old.unlink(missing_ok=True)
         meta = {"name": ep.name, "domain": ep.domain, "seed": ep.seed, "task": ep.task.to_dict(),
                 "success": ep.success, "cameras": list(ep.images), "labels": ep.labels, "segments": ep.segments}
-        tmp = cached.with_suffix(".tmp.npz")
+        # several processes (DDP ranks) may build the same cache at once: each writes its own file and
+        # the last rename wins; both are identical
+        tmp = self.cache_dir / f".{key}.{os.getpid()}.tmp.npz"
         np.savez(tmp, meta=json.dumps(meta), image_steps=ep.image_steps, state=ep.state, action=ep.action,
                  **{f"img_{c}": v for c, v in ep.images.items()})
         os.replace(tmp, cached)

@@ -23,6 +23,7 @@ from hirobot_common.ros_util import declare_string_list, message_class, ros_cont
 
 
 SPIN_S = 0.002  # the last 2 ms before a message is due are busy-waited
+MATCH_SETTLE_S = 0.5  # after every topic has a subscriber, before the first message
 
 
 class BagPlayer(Node):
@@ -65,10 +66,17 @@ class BagPlayer(Node):
                 f"'hirobot bag reindex {self.reader.path}' repairs it. {'; '.join(self.reader.errors)}")
 
     def wait_for_subscribers(self) -> None:
+        """Wait (up to ``wait_for_subscribers`` s) until every topic has a subscriber, then a moment
+        more: the publisher side matches before the subscriber side does, and samples sent in between
+        arrive late, in a burst, which would spoil the timing of the first messages."""
         deadline = time.monotonic() + self.wait
         while time.monotonic() < deadline and not all(
                 pub.get_subscription_count() > 0 for pub in self.publishers_by_topic.values()):
             rclpy.spin_once(self, timeout_sec=0.02)
+        if self.wait > 0 and all(pub.get_subscription_count() > 0 for pub in self.publishers_by_topic.values()):
+            settle = time.monotonic() + MATCH_SETTLE_S
+            while time.monotonic() < settle:
+                rclpy.spin_once(self, timeout_sec=0.02)
 
     def play_once(self) -> int:
         """Publish the bag once, paced by its log times. Returns the number of messages published."""

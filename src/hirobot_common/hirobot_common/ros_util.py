@@ -55,20 +55,19 @@ def declare_string_list(node: Node, name: str) -> list[str]:
         return []
 
 
-class _Throttle:
-    """Lets one log line through per ``period`` seconds so a flood of bad input cannot flood the log."""
+class Throttle:
+    """Lets one log line per key through every ``period`` seconds, so a flood of bad input cannot
+    flood the log while different problems are still each reported."""
 
     def __init__(self, period: float = 2.0):
         self.period = period
-        self.last = -float("inf")
-        self.suppressed = 0
+        self._last: dict[str, float] = {}
 
-    def ready(self) -> bool:
+    def ready(self, key: str = "") -> bool:
         now = time.monotonic()
-        if now - self.last >= self.period:
-            self.last = now
+        if now - self._last.get(key, -float("inf")) >= self.period:
+            self._last[key] = now
             return True
-        self.suppressed += 1
         return False
 
 
@@ -79,7 +78,7 @@ def safe_subscription(node: Node, msg_class: Type, topic: str, callback: Callabl
     UTF-8) raises out of ``spin`` and ends the process. We take the raw bytes, deserialize ourselves,
     and log and drop what fails, as well as anything the callback itself raises.
     """
-    throttle = _Throttle()
+    throttle = Throttle()
 
     def on_raw(data: bytes):
         try:

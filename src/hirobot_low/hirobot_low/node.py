@@ -18,7 +18,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 
 from hirobot_common import topics
-from hirobot_common.ros_util import safe_subscription, spin_node
+from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, Command
 
 from .policy import LowLevelRunner
@@ -43,7 +43,7 @@ class LowLevelNode(Node):
         self.state: tuple | None = None
         self.command: Command | None = None
         self.latencies: list[float] = []
-        self._last_warn: dict[str, float] = {}
+        self._throttle = Throttle()
         sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
         for cam in self.runner.cfg.cameras:
             safe_subscription(self, Image, topics.camera(cam), lambda m, c=cam: self.on_image(c, m), sensor)
@@ -55,9 +55,7 @@ class LowLevelNode(Node):
         self.get_logger().info(f"low level ready: {checkpoint} ({', '.join(self.runner.cfg.cameras)})")
 
     def warn(self, key: str, text: str) -> None:
-        now = time.monotonic()
-        if now - self._last_warn.get(key, -1e9) > 2.0:
-            self._last_warn[key] = now
+        if self._throttle.ready(key):
             self.get_logger().warning(text)
 
     def on_image(self, cam: str, msg: Image) -> None:

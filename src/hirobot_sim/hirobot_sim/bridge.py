@@ -24,7 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 
 from hirobot_common import topics
-from hirobot_common.ros_util import safe_subscription, spin_node
+from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, EpisodeStatus
 from hirobot_msgs.srv import ResetEpisode
 
@@ -64,7 +64,7 @@ class RobotBridge(Node):
         self.create_timer(1.0 / CONTROL_HZ, self.control_tick)
         self.create_timer(1.0 / float(p("camera_rate").value), self.publish_images)
         self.create_timer(1.0 / float(p("status_rate").value), self.publish_status)
-        self._throttle = {}
+        self._throttle = Throttle()
 
     # -- episodes -----------------------------------------------------------------------------
     def reset(self, domain: str, seed: int, task: str) -> str:
@@ -97,9 +97,7 @@ class RobotBridge(Node):
 
     # -- chunks -------------------------------------------------------------------------------
     def _warn(self, key: str, text: str) -> None:
-        now = self.get_clock().now().nanoseconds * 1e-9
-        if now - self._throttle.get(key, -1e9) > 2.0:
-            self._throttle[key] = now
+        if self._throttle.ready(key):
             self.get_logger().warning(text)
 
     def on_chunk(self, msg: ActionChunk) -> None:

@@ -98,6 +98,26 @@ def test_normalization_round_trips_and_travels_with_the_weights(tmp_path):
     assert torch.equal(model.eval().predict_action_chunk(b, noise), again.eval().predict_action_chunk(b, noise))
 
 
+def test_relative_action_dims_are_offsets_from_the_state():
+    cfg = FlowVLAConfig(relative_action_dims=(0, 1, 2, 3, 4, 5), **SMALL)
+    model = FlowVLA(cfg).eval()
+    b = batch(cfg)
+    rel = model.to_relative(b["actions"], b["state"])
+    assert torch.allclose(rel[..., :6], b["actions"][..., :6] - b["state"][:, None, :6])
+    assert torch.equal(rel[..., 6], b["actions"][..., 6])          # the gripper stays absolute
+    assert torch.allclose(model.from_relative(rel, b["state"]), b["actions"], atol=1e-6)
+    # the sampled chunk follows the state: the same relative prediction lands around a moved arm
+    noise = torch.randn(3, cfg.horizon, cfg.max_action_dim)
+    moved = dict(b, state=b["state"] + 0.0)
+    moved["state"][:, :6] += 1.0
+    model.state_proj.weight.data.zero_()                            # make the prediction ignore the state ...
+    shift = model.predict_action_chunk(moved, noise) - model.predict_action_chunk(b, noise)
+    assert torch.allclose(shift[..., :6], torch.ones_like(shift[..., :6]), atol=1e-4)  # ... then it moves with it
+    assert torch.allclose(shift[..., 6], torch.zeros_like(shift[..., 6]), atol=1e-4)
+    with pytest.raises(ValueError, match="relative_action_dims"):
+        FlowVLAConfig(relative_action_dims=(9,))
+
+
 def test_sentence_encoder_loads_shipped_weights_and_knows_paraphrases():
     from hirobot_low.text_encoder import shared_encoder
 

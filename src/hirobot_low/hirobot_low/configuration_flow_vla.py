@@ -16,12 +16,19 @@ class FlowVLAConfig:
       action_dim: action length of the domain (7, 14, 16); padded to ``max_action_dim`` with a mask,
         as pi0 does, so one architecture serves every embodiment.
       horizon: H, actions per chunk (50 at 50 Hz = 1 s).
+      relative_action_dims: action dims predicted as an offset from the same entry of the current state
+        (arm joints: the chunk's targets stay near where the arm is, so errors are small in radians);
+        the others (grippers, base velocities) are absolute.
     Architecture
       d_model, n_heads, ff_mult: transformer width, heads, MLP expansion.
       prefix_layers: layers of the bidirectional prefix transformer (images, command, state).
       expert_layers: layers of the action expert; each attends to the prefix (KV computed once per
         chunk) and to the other action tokens.
-      image_grid: each camera becomes image_grid x image_grid tokens.
+      image_grid: each camera becomes image_grid x image_grid pooled feature tokens ...
+      keypoints: ... plus this many spatial-softmax keypoint tokens (expected x, y of a feature map:
+        precise positions that average pooling loses). The conv features are FiLM-modulated by the
+        command, so keypoints can follow the object it names.
+      augment_shift: training-time random image shift in pixels (0: none).
       text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
     Inference
       num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
@@ -38,6 +45,7 @@ class FlowVLAConfig:
     max_state_dim: int = 17
     max_action_dim: int = 16
     horizon: int = 50
+    relative_action_dims: tuple = ()
     # Architecture
     d_model: int = 128
     n_heads: int = 4
@@ -45,6 +53,8 @@ class FlowVLAConfig:
     prefix_layers: int = 3
     expert_layers: int = 3
     image_grid: int = 4
+    keypoints: int = 16
+    augment_shift: int = 4
     text_dim: int = 384
     text_tokens: int = 2
     dropout: float = 0.0
@@ -62,6 +72,9 @@ class FlowVLAConfig:
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
         self.betas = tuple(self.betas)
+        self.relative_action_dims = tuple(int(i) for i in self.relative_action_dims)
+        if any(not 0 <= i < min(self.action_dim, self.state_dim) for i in self.relative_action_dims):
+            raise ValueError(f"relative_action_dims {self.relative_action_dims} must index both action and state")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if not 0 < self.state_dim <= self.max_state_dim:

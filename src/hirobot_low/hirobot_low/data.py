@@ -52,9 +52,19 @@ class ChunkSamples(torch.utils.data.Dataset):
         return len(self.index)
 
     def statistics(self) -> dict:
-        states, actions = np.concatenate(self.states), np.concatenate(self.actions)
-        return {"state_mean": states.mean(0), "state_std": states.std(0), "action_mean": actions.mean(0),
-                "action_std": actions.std(0)}
+        """Normalization of the model's targets: relative dims are chunk offsets a[k+h] - s[k]."""
+        states = np.concatenate(self.states)
+        rel = list(self.cfg.relative_action_dims)
+        targets = []
+        for acts, st in zip(self.actions, self.states):
+            ks = np.arange(0, len(acts), 5)
+            idx = np.minimum(ks[:, None] + np.arange(self.cfg.horizon)[None], len(acts) - 1)  # (K, H)
+            chunk = acts[idx].copy()                                  # (K, H, A)
+            chunk[..., rel] -= st[ks][:, None, rel]
+            targets.append(chunk.reshape(-1, acts.shape[1]))
+        targets = np.concatenate(targets)
+        return {"state_mean": states.mean(0), "state_std": states.std(0), "action_mean": targets.mean(0),
+                "action_std": targets.std(0)}
 
     def __getitem__(self, i: int) -> dict:
         e, k = self.index[i]

@@ -12,6 +12,7 @@ never attends to actions, so the attention mask is pi0's blockwise one:
 The expert predicts the flow-matching velocity v(x_tau, tau) that carries noise (tau=1) to actions
 (tau=0); sampling integrates it with ``num_steps`` Euler steps. Actions and state are normalized with
 statistics stored in the weights (buffers), and padded to max dims with masks (7/14/16-D robots).
+Arm-joint actions can be predicted relative to the current joint state (``relative_action_dims``).
 """
 
 from __future__ import annotations
@@ -34,26 +35,59 @@ def sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class ImageEncoder(nn.Module):
-    """(B, N_cam, 3, S, S) float in [0, 1] -> (B, N_cam * G * G, D) tokens, one conv net shared by the cameras."""
+    """(B, N_cam, 3, S, S) images in [0, 1] + (B, D) command features -> (B, N_cam * (G*G + K), D) tokens.
+
+    One conv net shared by the cameras, FiLM-modulated by the command after each conv (as in RT-1), so
+    what it extracts depends on which object is asked for. Per camera: G x G average-pooled tokens and
+    K spatial-softmax keypoint tokens (expected feature position on the S/8 x S/8 map)."""
 
     def __init__(self, cfg: FlowVLAConfig):
         super().__init__()
-        d, g = cfg.d_model, cfg.image_grid
-        self.net = nn.Sequential(
-            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GELU(),
-            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
-            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),
-            nn.AdaptiveAvgPool2d(g), nn.Conv2d(128, d, 1),
-        )
+        d, g, k = cfg.d_model, cfg.image_grid, cfg.keypoints
+        widths = (32, 64, 128)
+        self.convs = nn.ModuleList([nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.Conv2d(32, 64, 3, stride=2, padding=1),
+                                    nn.Conv2d(64, 128, 3, stride=2, padding=1)])
+        self.film = nn.Linear(d, 2 * sum(widths))
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)  # starts as the identity modulation
+        self.widths = widths
+        self.pool = nn.AdaptiveAvgPool2d(g)
+        self.grid_proj = nn.Conv2d(128, d, 1)
+        self.keypoint_logits = nn.Conv2d(128, k, 1) if k else None
+        self.keypoint_proj = nn.Linear(2, d)
+        self.keypoint_embedding = nn.Parameter(torch.randn(1, k, d) * 0.02)
         self.camera_embedding = nn.Parameter(torch.zeros(len(cfg.cameras), 1, d))
         self.grid_embedding = nn.Parameter(torch.randn(1, g * g, d) * 0.02)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         b, n = images.shape[:2]
-        x = self.net(images.flatten(0, 1) * 2.0 - 1.0)            # (B*N, D, G, G)
-        x = x.flatten(2).transpose(1, 2)                            # (B*N, G*G, D)
-        x = x.view(b, n, -1, x.shape[-1]) + self.camera_embedding + self.grid_embedding[:, None][0]
-        return x.flatten(1, 2)                                      # (B, N*G*G, D)
+        x = images.flatten(0, 1) * 2.0 - 1.0                        # (B*N, 3, S, S)
+        film = self.film(command).repeat_interleave(n, dim=0)       # (B*N, 2 * sum(widths))
+        offset = 0
+        for conv, w in zip(self.convs, self.widths):
+            gamma, beta = film[:, offset:offset + w], film[:, offset + w:offset + 2 * w]
+            offset += 2 * w
+            x = F.gelu(conv(x) * (1 + gamma[..., None, None]) + beta[..., None, None])
+        tokens = self.grid_proj(self.pool(x)).flatten(2).transpose(1, 2) + self.grid_embedding  # (B*N, G*G, D)
+        if self.keypoint_logits is not None:
+            logits = self.keypoint_logits(x)                        # (B*N, K, h, w)
+            h, w = logits.shape[-2:]
+            attn = logits.flatten(2).softmax(-1).view_as(logits)
+            ys = torch.linspace(-1, 1, h, device=x.device)
+            xs = torch.linspace(-1, 1, w, device=x.device)
+            kp = torch.stack([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], dim=-1)  # (B*N, K, 2)
+            tokens = torch.cat([tokens, self.keypoint_proj(kp) + self.keypoint_embedding], dim=1)
+        tokens = tokens.view(b, n, -1, tokens.shape[-1]) + self.camera_embedding
+        return tokens.flatten(1, 2)                                  # (B, N*(G*G+K), D)
+
+
+def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """(B, N, 3, S, S) -> the same, each image shifted by up to ``pad`` pixels (edge-padded): DrQ's augmentation."""
+    b, n, c, s, _ = images.shape
+    x = F.pad(images.flatten(0, 1), (pad,) * 4, mode="replicate")
+    dx, dy = torch.randint(0, 2 * pad + 1, (2, b * n)).tolist()
+    out = torch.stack([x[i, :, dy[i]:dy[i] + s, dx[i]:dx[i] + s] for i in range(b * n)])
+    return out.view(b, n, c, s, s)
 
 
 class Attention(nn.Module):
@@ -128,6 +162,7 @@ class FlowVLA(nn.Module):
         mask = torch.zeros(cfg.max_action_dim, dtype=torch.bool)
         mask[: cfg.action_dim] = True
         self.register_buffer("action_mask", mask)                   # (A_max,) real action dims
+        self.relative = list(cfg.relative_action_dims)
 
     # -- normalization -------------------------------------------------------------------------
     def set_normalization(self, state_mean, state_std, action_mean, action_std) -> None:
@@ -141,18 +176,37 @@ class FlowVLA(nn.Module):
     def _pad(self, x: torch.Tensor, size: int) -> torch.Tensor:
         return F.pad(x, (0, size - x.shape[-1]))
 
-    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:   # (..., action_dim) -> (..., A_max)
+    def to_relative(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """(B, H, action_dim) raw actions -> the same with ``relative_action_dims`` minus the state (B, S)."""
+        if not self.relative:
+            return actions
+        out = actions.clone()
+        out[..., self.relative] -= state[:, None, self.relative]
+        return out
+
+    def from_relative(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        if not self.relative:
+            return actions
+        out = actions.clone()
+        out[..., self.relative] += state[:, None, self.relative]
+        return out
+
+    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:   # (..., action_dim) -> (..., A_max), relative a
         return self._pad((a - self.action_mean) / self.action_std, self.cfg.max_action_dim)
 
-    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:  # (..., A_max) -> (..., action_dim)
+    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:  # (..., A_max) -> (..., action_dim), relative a
         return a[..., : self.cfg.action_dim] * self.action_std + self.action_mean
 
     # -- prefix --------------------------------------------------------------------------------
     def encode_prefix(self, batch: dict) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Run the prefix once; returns each expert layer's keys/values over it (the KV cache)."""
         b = batch["state"].shape[0]
-        img = self.image_encoder(batch["images"]) + self.prefix_type[0]
-        txt = self.text_proj(batch["text"]).view(b, self.cfg.text_tokens, -1) + self.prefix_type[1]
+        txt = self.text_proj(batch["text"]).view(b, self.cfg.text_tokens, -1)
+        images = batch["images"]
+        if self.training and self.cfg.augment_shift:
+            images = random_shift(images, self.cfg.augment_shift)
+        img = self.image_encoder(images, txt.mean(1)) + self.prefix_type[0]
+        txt = txt + self.prefix_type[1]
         state = (batch["state"] - self.state_mean) / self.state_std
         state_mask = torch.ones_like(state)
         st = self.state_proj(torch.cat([self._pad(state, self.cfg.max_state_dim),
@@ -174,7 +228,7 @@ class FlowVLA(nn.Module):
     # -- policy API ----------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """Flow-matching loss on a batch: (loss, {"loss": float})."""
-        a = self.normalize_actions(batch["actions"])                # (B, H, A_max)
+        a = self.normalize_actions(self.to_relative(batch["actions"], batch["state"]))  # (B, H, A_max)
         b = a.shape[0]
         noise = torch.randn_like(a)
         # pi0 samples the flow time from a Beta leaning toward noise, kept inside (0.001, 1)
@@ -198,7 +252,7 @@ class FlowVLA(nn.Module):
         for i in range(self.cfg.num_steps):
             t = torch.full((b,), 1.0 + i * dt)
             x = x + dt * self.velocity(x, t, cache)
-        return self.unnormalize_actions(x)
+        return self.from_relative(self.unnormalize_actions(x), batch["state"])
 
     def reset(self) -> None:
         """No recurrent state: chunks depend only on the current observation."""

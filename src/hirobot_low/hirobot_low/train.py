@@ -88,6 +88,7 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
 
     from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.scene import ARM_JOINTS, sample_layout
 
     demos = DemoDataset(args.demos, domain=args.domain)
     n = min(len(demos), args.episodes) if args.episodes else len(demos)
@@ -96,8 +97,11 @@ def main(argv=None) -> int:
         return 2
     episodes = [demos.episode(i) for i in range(n)]
     overrides = json.loads(args.config)
+    layout = sample_layout(args.domain, 0)
     cfg = FlowVLAConfig(cameras=DOMAIN_CAMERAS[args.domain], state_dim=episodes[0].state.shape[1],
-                        action_dim=episodes[0].action.shape[1], **overrides)
+                        action_dim=episodes[0].action.shape[1],
+                        relative_action_dims=[a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)],
+                        **overrides)
     data = ChunkSamples(episodes, cfg, embed_labels(lab for ep in episodes for lab in ep.labels))
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())

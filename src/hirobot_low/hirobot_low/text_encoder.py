@@ -83,6 +83,11 @@ class SentenceEncoder(nn.Module):
     @torch.no_grad()
     def forward(self, texts: list[str]) -> torch.Tensor:
         """(N,) strings -> (N, 384) L2-normalized sentence embeddings."""
+        return self.encode(texts)[1]
+
+    @torch.no_grad()
+    def encode(self, texts: list[str]) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """(N,) strings -> ([(T_i, 384)] contextual token features incl. [CLS]/[SEP], (N, 384) sentence embeddings)."""
         enc = self.tokenizer.encode_batch(list(texts))
         n = max(len(e.ids) for e in enc)
         ids = torch.tensor([e.ids + [0] * (n - len(e.ids)) for e in enc])
@@ -93,7 +98,7 @@ class SentenceEncoder(nn.Module):
         for layer in self.layers:
             x = layer(x, bias)
         pooled = (x * mask[..., None]).sum(1) / mask.sum(1, keepdim=True)
-        return F.normalize(pooled, dim=-1)
+        return [x[i, : len(e.ids)] for i, e in enumerate(enc)], F.normalize(pooled, dim=-1)
 
 
 @functools.lru_cache(maxsize=1)

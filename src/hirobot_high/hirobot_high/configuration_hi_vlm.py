@@ -1,0 +1,69 @@
+"""Configuration of the high-level policy: a small prefix-LM VLM over camera images and the conversation."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+# the camera that shows the whole scene in each domain: the high level looks at it
+OVERVIEW_CAMERA = {"table_bussing": "shoulder", "sandwich": "base", "grocery": "base"}
+
+
+@dataclass
+class HiVLMConfig:
+    """Every field of the high-level policy (one model for all three domains).
+
+    Inputs
+      image_size: the overview camera is resized to this (the objects must stay visible: 160 px).
+      image_grid: the image becomes image_grid x image_grid tokens.
+      user_tokens: each user turn enters as up to this many contextual MiniLM token features
+        (the words matter: "not the bowl"); robot utterances and commands enter as one pooled
+        sentence-embedding token each.
+      max_turns: the most recent turns kept (the first user prompt is always kept).
+      text_dim: MiniLM's width (384).
+    Output
+      vocab: the WordPiece ids the decoder can emit (a sub-vocabulary of MiniLM's, taken from the
+        training targets: commands and utterances), stored with the checkpoint.
+      max_command_tokens, max_utterance_tokens: decoding limits.
+    Architecture
+      d_model, n_heads, layers, ff_mult: the prefix-LM transformer (prefix bidirectional, suffix causal).
+    Training
+      lr, warmup_steps, betas, weight_decay, grad_clip, ema_decay: the low level's recipe.
+    """
+
+    image_size: int = 160
+    image_grid: int = 5
+    user_tokens: int = 20
+    max_turns: int = 14
+    text_dim: int = 384
+    vocab: tuple = ()
+    max_command_tokens: int = 16
+    max_utterance_tokens: int = 32
+    d_model: int = 256
+    n_heads: int = 4
+    layers: int = 3
+    ff_mult: int = 4
+    lr: float = 3e-4
+    warmup_steps: int = 300
+    betas: tuple = (0.9, 0.95)
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.vocab = tuple(int(v) for v in self.vocab)
+        self.betas = tuple(self.betas)
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads}")
+        if self.image_size % 8 or self.image_size // 8 < self.image_grid:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of 8 and >= 8 * image_grid")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HiVLMConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown config field(s) {sorted(unknown)}: checkpoint from a newer hirobot?")
+        return cls(**d)

@@ -41,7 +41,7 @@ class HiVLMConfig:
     d_model: int = 256
     n_heads: int = 4
     layers: int = 3
-    ff_mult: int = 4
+    ff_mult: int = 2
     lr: float = 3e-4
     warmup_steps: int = 300
     betas: tuple = (0.9, 0.95)

@@ -42,7 +42,7 @@ def select(layout: Layout, selector: str) -> list[str]:
     return out
 
 
-def _natural_destination(layout: Layout, obj_id: str) -> str:
+def natural_destination(layout: Layout, obj_id: str) -> str:
     if layout.domain == "table_bussing":
         return "trash_bin" if layout.object(obj_id).kind_info.category == "trash" else "bussing_box"
     return {"sandwich": "cutting_board", "grocery": "basket"}[layout.domain]
@@ -58,7 +58,7 @@ def base_spec(layout: Layout, base: str) -> TaskSpec:
                 raise IntentError(f"nothing here is {sel!r}")
             ordered += [i for i in (ids[:1] if base.startswith("items:") else
                                     sorted(ids, key=lambda i: -layout.object(i).pos[0])) if i not in ordered]
-        targets = {i: _natural_destination(layout, i) for i in ordered}
+        targets = {i: natural_destination(layout, i) for i in ordered}
         if layout.domain == "grocery":
             targets["basket"] = "table"
         forbidden = [o.id for o in layout.objects if o.id not in targets]
@@ -83,7 +83,7 @@ def add_targets(spec: TaskSpec, layout: Layout, ids: list) -> TaskSpec:
         tail = [(o, d) for o, d in items if o == "basket"]
         items = [(o, d) for o, d in items if o != "basket"]
     have = {o for o, _ in items + tail}
-    items += [(i, _natural_destination(layout, i)) for i in ids if i not in have]
+    items += [(i, natural_destination(layout, i)) for i in ids if i not in have]
     if layout.domain == "grocery" and not tail:
         tail = [("basket", "table")]
     return _with_targets(spec, layout, dict(items + tail))
@@ -167,14 +167,14 @@ def acceptable_commands(layout: Layout, intent: dict, done: list[str]) -> list[s
         return ["put the basket on the table"]
     if held is not None:
         first_bread = "put the bread on the cutting board" not in done
-        return [place_label(layout, held, spec.targets.get(held) or _natural_destination(layout, held), first_bread)]
+        return [place_label(layout, held, spec.targets.get(held) or natural_destination(layout, held), first_bread)]
     steps = [s for s in remaining_steps(layout, spec, done) if not s.startswith("put")]
     if not steps:
         return [HOME]
     ok = [steps[0]]
-    if steps[0].startswith("pick up") and layout.domain != "sandwich":  # sandwich order matters (bread first)
+    if steps[0].startswith("pick up") and steps[0] != "pick up one slice of bread":  # bread order matters
         for s in steps[1:]:
-            if not s.startswith("pick up") or s == "pick up the basket":
+            if not s.startswith("pick up") or s in ("pick up the basket", "pick up one slice of bread"):
                 break
             ok.append(s)
     return ok

@@ -238,6 +238,13 @@ class Generator:
             out.append(self._example(layout, answered, new_intent, done, scenario, "none", fam, ""))
         return [e for e in out if e is not None]
 
+    def plain_example(self, layout: Layout, task: str, done: list, evaluation: bool = False) -> Example | None:
+        """What labelled demos alone give (the no-synthetic-data ablation): the task's own goal as the
+        prompt, the commands so far, the next command, no words back."""
+        spec, _ = apply_intent(layout, {"base": task}, [])
+        return self._example(layout, [("user", spec.goal)] + [("command", c) for c in done], {"base": task, "ops": []},
+                             done, scenario_of_prompt(layout.domain, task), "none", "plain", "")
+
     @staticmethod
     def _key(layout: Layout, base: str) -> str:
         return "items:{item}" if base.startswith("items:") else base

@@ -1,0 +1,218 @@
+"""High-level training data: p_gen conversations at real demo frames, encoded for the VLM.
+
+``moments(episode)`` yields the frames where the high level decides (inside each skill segment, away
+from its boundaries) with the commands carried out before; ``build_examples`` writes conversations
+there; ``Conversations`` turns examples into tensors (conversation features from the frozen MiniLM,
+cached per distinct text; answer tokens in the sub-vocabulary).
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+
+import numpy as np
+import torch
+
+from hirobot_sim.episodes import IMAGE_EVERY, Episode
+from hirobot_sim.expert import plan
+from hirobot_sim.scene import sample_layout
+from hirobot_sim.tasks import TASKS, make_task
+
+from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
+from .modeling_hi_vlm import CLS, PAD, ROLES, SEP
+from .pgen import Example, Generator
+
+MARGIN_STEPS = 10  # frames this close (0.2 s) to a skill boundary are ambiguous: not used
+
+
+@functools.lru_cache(maxsize=1)
+def encoder():
+    from hirobot_low.text_encoder import shared_encoder
+    return shared_encoder()
+
+
+@functools.lru_cache(maxsize=200_000)
+def user_features(text: str, max_tokens: int) -> torch.Tensor:
+    """(T, 384) contextual MiniLM features of a user turn ([CLS] words [SEP], at most max_tokens)."""
+    return encoder().encode([text])[0][0][:max_tokens].clone()
+
+
+@functools.lru_cache(maxsize=200_000)
+def sentence_features(text: str) -> torch.Tensor:
+    """(384,) MiniLM sentence embedding of a robot utterance or a command."""
+    return encoder()([text])[0].clone()
+
+
+def token_ids(text: str) -> list[int]:
+    """MiniLM WordPiece ids of a text, without [CLS]/[SEP]."""
+    return encoder().tokenizer.encode(text).ids[1:-1]
+
+
+def domain_skills(domain: str, seeds=range(200)) -> list[str]:
+    """Every command the oracle can ask for in a domain (library tasks, and each object taken alone)."""
+    from hirobot_sim.expert import pick_label, place_label
+
+    from .intent import natural_destination
+
+    labels = {"go back to home position"}
+    for seed in seeds:
+        layout = sample_layout(domain, seed)
+        for task in TASKS[domain]:
+            try:
+                labels.update(step[0] for step in plan(layout, make_task(layout, task)))
+            except ValueError:
+                pass
+        for o in layout.objects:
+            labels.add(pick_label(layout, o.id))
+            labels.update(place_label(layout, o.id, natural_destination(layout, o.id), first) for first in (True, False))
+    return sorted(labels)
+
+
+def build_vocab(texts) -> list[int]:
+    ids = {CLS, SEP, PAD, 100}  # 100: [UNK]
+    for t in texts:
+        ids.update(token_ids(t))
+    return sorted(ids)
+
+
+def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
+    """(frame index, commands done before, the ongoing command) inside each skill segment of a demo."""
+    layout = sample_layout(ep.domain, ep.seed)
+    planned = {step[0] for step in plan(layout, ep.task)}
+    done = []
+    for seg in ep.segments:
+        if seg["label"] not in planned:  # an injected corrective primitive, not a high-level decision
+            continue
+        lo, hi = seg["start"] + MARGIN_STEPS, seg["end"] - MARGIN_STEPS
+        frames = sorted({s // IMAGE_EVERY for s in range(lo, hi + 1)} & set(range(len(ep.image_steps))))
+        for f in rng.sample(frames, min(per_segment, len(frames))):
+            yield f, list(done), seg["label"]
+        done.append(seg["label"])
+
+
+def build_examples(episodes, generator: Generator, evaluation: bool = False, per_segment: int = 2,
+                   seed: int = 0, synthetic: bool = True) -> list[Example]:
+    """Conversations at demo moments. ``synthetic=False``: the ablation without p_gen, where the only
+    words are each demo's own task prompt (the labelled segments alone)."""
+    rng = random.Random(seed)
+    out = []
+    for ep in episodes:
+        layout = sample_layout(ep.domain, ep.seed)
+        for frame, done, ongoing in moments(ep, rng, per_segment):
+            if synthetic:
+                examples = generator.moment_examples(layout, done, evaluation)
+            else:
+                examples = [generator.plain_example(layout, ep.task.name, done, evaluation)]
+            for ex in examples:
+                if ex is None:
+                    continue
+                ex.episode, ex.frame = ep.name, frame
+                # the ongoing command was already issued: keep issuing it (nothing new was said)
+                if ex.response == "none" and ex.command == ongoing and rng.random() < 0.5:
+                    ex.turns = ex.turns + [["command", ongoing]]
+                out.append(ex)
+    return out
+
+
+def overview_frames(ep: Episode, indices, size: int) -> dict:
+    """{(episode name, frame index): (3, size, size) uint8} of the episode's overview camera."""
+    import cv2
+
+    frames = ep.images[OVERVIEW_CAMERA[ep.domain]]
+    return {(ep.name, i): cv2.resize(frames[i], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1).copy()
+            for i in sorted(set(indices))}
+
+
+def demo_conversations(demos, domains, size: int, generator: Generator, synthetic: bool = True,
+                       evaluation: bool = False, episodes_per_domain: int = 0, seed: int = 0):
+    """(examples, frames) from a DemoDataset folder, one episode in memory at a time."""
+    from hirobot_sim.episodes import DemoDataset
+
+    examples, frames, count = [], {}, 0
+    for domain in domains:
+        ds = DemoDataset(demos, domain=domain)
+        n = min(len(ds), episodes_per_domain) if episodes_per_domain else len(ds)
+        for i in range(n):
+            ep = ds.episode(i)
+            exs = build_examples([ep], generator, evaluation=evaluation, synthetic=synthetic, seed=seed + count)
+            frames.update(overview_frames(ep, [e.frame for e in exs], size))
+            examples += exs
+            count += 1
+    return examples, frames, count
+
+
+def image_tensor(image: np.ndarray, size: int) -> torch.Tensor:
+    """A live (H, W, 3) uint8 image -> (1, 3, size, size) float in [0, 1]."""
+    import cv2
+
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
+    img = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(img.transpose(2, 0, 1).copy()).float().div_(255.0)[None]
+
+
+def encode_turns(turns: list, cfg: HiVLMConfig) -> dict:
+    """Conversation turns -> ctx tensors (unbatched): features (C, 384), role, age, pos (C,)."""
+    turns = [t for t in turns if t[0] in ROLES]
+    if len(turns) > cfg.max_turns:  # the first prompt stays: it says what the task is
+        turns = turns[:1] + turns[-(cfg.max_turns - 1):]
+    feats, role, age, pos = [], [], [], []
+    for i, (who, text) in enumerate(turns):
+        ago = len(turns) - 1 - i
+        x = user_features(text, cfg.user_tokens) if who == "user" else sentence_features(text)[None]
+        feats.append(x)
+        role += [ROLES[who]] * len(x)
+        age += [ago] * len(x)
+        pos += list(range(len(x)))
+    if not feats:
+        feats, role, age, pos = [torch.zeros(1, cfg.text_dim)], [ROLES["user"]], [0], [0]
+    return {"ctx": torch.cat(feats), "ctx_role": torch.tensor(role), "ctx_age": torch.tensor(age),
+            "ctx_pos": torch.tensor(pos)}
+
+
+def answer_tokens(command: str, utterance: str, cfg: HiVLMConfig, index: dict) -> torch.Tensor:
+    """[CLS] command [SEP] utterance [SEP] as sub-vocabulary indices."""
+    cmd = token_ids(command)[: cfg.max_command_tokens]
+    utt = token_ids(utterance)[: cfg.max_utterance_tokens] if utterance else []
+    unk = index[100]
+    return torch.tensor([index[CLS]] + [index.get(t, unk) for t in cmd] + [index[SEP]]
+                        + [index.get(t, unk) for t in utt] + [index[SEP]])
+
+
+def collate(items: list) -> dict:
+    """Pad conversations and answers of a list of samples into a batch."""
+    b = len(items)
+    c = max(len(it["ctx"]) for it in items)
+    a = max(len(it["suffix"]) for it in items)
+    out = {"images": torch.stack([it["images"] for it in items]),
+           "ctx": torch.zeros(b, c, items[0]["ctx"].shape[1]), "ctx_mask": torch.zeros(b, c, dtype=torch.bool),
+           "suffix": torch.zeros(b, a, dtype=torch.long), "suffix_mask": torch.zeros(b, a, dtype=torch.bool)}
+    for k in ("ctx_role", "ctx_age", "ctx_pos"):
+        out[k] = torch.zeros(b, c, dtype=torch.long)
+    for i, it in enumerate(items):
+        n = len(it["ctx"])
+        out["ctx"][i, :n] = it["ctx"]
+        out["ctx_mask"][i, :n] = True
+        for k in ("ctx_role", "ctx_age", "ctx_pos"):
+            out[k][i, :n] = it[k]
+        m = len(it["suffix"])
+        out["suffix"][i, :m] = it["suffix"]
+        out["suffix_mask"][i, :m] = True
+    return out
+
+
+class Conversations(torch.utils.data.Dataset):
+    def __init__(self, examples: list[Example], frames: dict, cfg: HiVLMConfig):
+        self.examples, self.frames, self.cfg = examples, frames, cfg
+        self.index = {tok: i for i, tok in enumerate(cfg.vocab)}
+
+    def __len__(self) -> int:
+        return len(self.examples)
+
+    def __getitem__(self, i: int) -> dict:
+        ex = self.examples[i]
+        item = encode_turns(ex.turns, self.cfg)
+        item["images"] = torch.from_numpy(self.frames[(ex.episode, ex.frame)]).float().div_(255.0)
+        item["suffix"] = answer_tokens(ex.command, ex.utterance, self.cfg, self.index)
+        return item

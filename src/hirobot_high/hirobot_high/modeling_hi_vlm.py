@@ -1,0 +1,165 @@
+"""The high-level policy: a small prefix-LM vision-language model.
+
+Prefix (bidirectional): image tokens of the overview camera, then the conversation: each user turn as
+its contextual all-MiniLM-L6-v2 token features (frozen, pretrained: the language knowledge), each robot
+utterance and each issued command as one MiniLM sentence embedding, all tagged with their role and how
+many turns ago they happened. Suffix (causal): the answer
+
+    [CLS] command tokens [SEP] utterance tokens [SEP]
+
+over a WordPiece sub-vocabulary of MiniLM (cfg.vocab), embedded with MiniLM's own word vectors, trained
+with next-token cross-entropy. The command comes first so it reaches the low level before the
+utterance is decoded, and its decoding is constrained to the skill vocabulary (a trie: see policy.py).
+
+                 prefix  suffix
+    prefix   [    1        0    ]
+    suffix   [    1     causal  ]
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .configuration_hi_vlm import HiVLMConfig
+
+CLS, SEP, PAD = 101, 102, 0
+ROLES = {"user": 0, "robot": 1, "command": 2}
+
+
+class ImageEncoder(nn.Module):
+    """(B, 3, S, S) in [0, 1] -> (B, G*G, D)."""
+
+    def __init__(self, cfg: HiVLMConfig):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GELU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),
+            nn.AdaptiveAvgPool2d(cfg.image_grid), nn.Conv2d(128, cfg.d_model, 1))
+        self.position = nn.Parameter(torch.randn(1, cfg.image_grid ** 2, cfg.d_model) * 0.02)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(images * 2.0 - 1.0).flatten(2).transpose(1, 2) + self.position
+
+
+class Layer(nn.Module):
+    """Pre-norm transformer layer whose attention takes a mask and returns its keys/values (the cache)."""
+
+    def __init__(self, d: int, heads: int, ff_mult: int):
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out = nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, ff_mult * d), nn.GELU(), nn.Linear(ff_mult * d, d))
+
+    def forward(self, x, mask=None, past=None):
+        """x (B, T, D); mask (B, 1, T, T_past + T) bool (True = may attend); past: (k, v) (B, h, T_past, D/h)."""
+        b, t, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        x = x + self.out(y.transpose(1, 2).reshape(b, t, d))
+        return x + self.mlp(self.norm2(x)), (k, v)
+
+
+class HiVLM(nn.Module):
+    """Batches are dicts:
+      images      (B, 3, S, S) float in [0, 1]     the overview camera
+      ctx         (B, C, 384) float                 conversation features (MiniLM), padded
+      ctx_role    (B, C) long                       0 user, 1 robot, 2 command
+      ctx_age     (B, C) long                       turns ago (0 = the latest turn)
+      ctx_pos     (B, C) long                       token position inside its turn
+      ctx_mask    (B, C) bool                       real (not padding)
+      suffix      (B, L) long                       answer token indices into cfg.vocab (training)
+      suffix_mask (B, L) bool
+    """
+
+    def __init__(self, cfg: HiVLMConfig, word_vectors: torch.Tensor | None = None):
+        super().__init__()
+        if not cfg.vocab:
+            raise ValueError("HiVLMConfig.vocab is empty: build it from the training targets (train.py)")
+        self.cfg = cfg
+        d, v = cfg.d_model, len(cfg.vocab)
+        self.image_encoder = ImageEncoder(cfg)
+        self.ctx_proj = nn.Linear(cfg.text_dim, d)
+        self.role = nn.Embedding(len(ROLES), d)
+        self.age = nn.Embedding(cfg.max_turns + 1, d)
+        self.ctx_position = nn.Embedding(cfg.user_tokens, d)
+        self.segment = nn.Parameter(torch.randn(3, d) * 0.02)      # image / conversation / answer
+        # MiniLM's word vectors of the sub-vocabulary: inputs and (tied) outputs of the decoder
+        self.register_buffer("word_vectors", torch.zeros(v, cfg.text_dim) if word_vectors is None else word_vectors.clone())
+        self.word_in = nn.Linear(cfg.text_dim, d)
+        self.answer_position = nn.Embedding(cfg.max_command_tokens + cfg.max_utterance_tokens + 4, d)
+        self.layers = nn.ModuleList(Layer(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.layers))
+        self.norm = nn.LayerNorm(d)
+        self.word_out = nn.Linear(d, cfg.text_dim)
+        self.out_bias = nn.Parameter(torch.zeros(v))
+        self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
+
+    # -- pieces --------------------------------------------------------------------------------
+    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> tokens (B, P, D), mask (B, P) bool."""
+        img = self.image_encoder(batch["images"]) + self.segment[0]
+        ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
+               + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
+               + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
+        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), batch["ctx_mask"]], dim=1)
+        return torch.cat([img, ctx], dim=1), mask
+
+    def embed_answer(self, tokens: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """tokens (B, L) indices into the sub-vocabulary -> (B, L, D)."""
+        pos = torch.arange(start, start + tokens.shape[1], device=tokens.device)
+        return self.word_in(self.word_vectors[tokens]) + self.answer_position(pos)[None] + self.segment[2]
+
+    def logits(self, h: torch.Tensor) -> torch.Tensor:
+        """(B, L, D) -> (B, L, V) over the sub-vocabulary."""
+        return self.word_out(self.norm(h)) @ self.word_vectors.T + self.out_bias
+
+    # -- training ------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """Next-token cross-entropy of the answer given the prefix."""
+        prefix, pmask = self.embed_prefix(batch)
+        answer = batch["suffix"]
+        amask = batch["suffix_mask"]
+        x = torch.cat([prefix, self.embed_answer(answer[:, :-1])], dim=1)
+        p, s = prefix.shape[1], answer.shape[1] - 1
+        causal = torch.ones(s, s, dtype=torch.bool, device=x.device).tril()
+        mask = torch.zeros(x.shape[0], p + s, p + s, dtype=torch.bool, device=x.device)
+        mask[:, :, :p] = pmask[:, None, :]
+        mask[:, p:, p:] = causal
+        mask[:, :p, p:] = False
+        mask = mask[:, None]
+        for layer in self.layers:
+            x, _ = layer(x, mask)
+        logits = self.logits(x[:, p:])
+        target, valid = answer[:, 1:], amask[:, 1:]
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
+        loss = (loss * valid.reshape(-1).float()).sum() / valid.sum().clamp_min(1)
+        return loss, {"loss": float(loss.detach())}
+
+    # -- inference -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def prefill(self, batch: dict) -> tuple[list, torch.Tensor]:
+        """Run the prefix once: (per-layer KV cache, prefix mask (B, P))."""
+        x, pmask = self.embed_prefix(batch)
+        mask = pmask[:, None, None, :].expand(-1, 1, x.shape[1], -1)
+        cache = []
+        for layer in self.layers:
+            x, kv = layer(x, mask)
+            cache.append(kv)
+        return cache, pmask
+
+    @torch.no_grad()
+    def step(self, token: torch.Tensor, position: int, cache: list, mask: torch.Tensor) -> tuple[torch.Tensor, list, torch.Tensor]:
+        """One decoding step: token (B,) sub-vocab index at answer ``position`` -> (logits (B, V), cache, mask)."""
+        x = self.embed_answer(token[:, None], position)
+        mask = torch.cat([mask, torch.ones(mask.shape[0], 1, dtype=torch.bool, device=mask.device)], dim=1)
+        new_cache = []
+        for layer, past in zip(self.layers, cache):
+            x, kv = layer(x, mask[:, None, None, :], past)
+            new_cache.append(kv)
+        return self.logits(x)[:, -1], new_cache, mask

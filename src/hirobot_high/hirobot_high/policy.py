@@ -1,0 +1,106 @@
+"""Running the high level: overview image + conversation -> (command, utterance).
+
+The command is decoded greedily inside a trie of the domain's skill labels, so it is always one the low
+level was trained on; the utterance is free text over the model's vocabulary. Shared by the ROS node,
+the evaluation and the benchmark, so all three run exactly the same inference.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from hirobot_common.checkpoint import load_checkpoint
+
+from .configuration_hi_vlm import HiVLMConfig
+from .data import encode_turns, image_tensor, token_ids
+from .modeling_hi_vlm import CLS, SEP, HiVLM
+
+
+def load_high_level(path) -> tuple[HiVLM, dict]:
+    return load_checkpoint(path, "hi_vlm", HiVLMConfig, HiVLM, "high-level", "python -m hirobot_high.train")
+
+
+@dataclass
+class Decision:
+    command: str
+    utterance: str
+    prefill_s: float
+    command_s: float       # prefill + command tokens: when the low level can have it
+    total_s: float
+    command_tokens: int
+    utterance_tokens: int
+
+
+class SkillTrie:
+    """Token sequences of the skill labels (each ending in [SEP]) in sub-vocabulary indices."""
+
+    def __init__(self, labels: list[str], index: dict):
+        self.root: dict = {}
+        self.labels = {}
+        for label in labels:
+            ids = [index[t] for t in token_ids(label) if t in index]
+            if len(ids) != len(token_ids(label)):
+                continue  # a word the model cannot write: it was never a training target
+            node = self.root
+            for t in ids + [index[SEP]]:
+                node = node.setdefault(t, {})
+            self.labels[tuple(ids)] = label
+        if not self.labels:
+            raise ValueError("none of the skill labels can be written with this model's vocabulary")
+
+
+class HighLevelRunner:
+    def __init__(self, checkpoint, domain: str, threads: int = 1):
+        if threads:
+            torch.set_num_threads(threads)
+        self.model, self.meta = load_high_level(checkpoint)
+        self.cfg: HiVLMConfig = self.model.cfg
+        self.domain = domain
+        skills = self.meta.get("skills", {}).get(domain)
+        if not skills:
+            raise ValueError(f"the high-level checkpoint knows no skills of domain {domain!r}")
+        self.index = {tok: i for i, tok in enumerate(self.cfg.vocab)}
+        self.trie = SkillTrie(skills, self.index)
+        from .data import encoder
+        self.tokenizer = encoder().tokenizer
+
+    def decide(self, image, turns: list) -> Decision:
+        """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first."""
+        t0 = time.perf_counter()
+        item = encode_turns(turns, self.cfg)
+        batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
+                 "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
+                 "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
+        cache, mask = self.model.prefill(batch)
+        t_prefill = time.perf_counter() - t0
+        sep = self.index[SEP]
+        token, pos = torch.tensor([self.index[CLS]]), 0
+        node, cmd = self.trie.root, []
+        while True:  # the command: only continuations that stay inside the skill trie
+            logits, cache, mask = self.model.step(token, pos, cache, mask)
+            pos += 1
+            allowed = torch.tensor(list(node))
+            choice = int(allowed[logits[0, allowed].argmax()])
+            node = node[choice]
+            if choice == sep:
+                break
+            cmd.append(choice)
+            token = torch.tensor([choice])
+        t_cmd = time.perf_counter() - t0
+        utt = []
+        token = torch.tensor([sep])
+        for _ in range(self.cfg.max_utterance_tokens):
+            logits, cache, mask = self.model.step(token, pos, cache, mask)
+            pos += 1
+            choice = int(logits[0].argmax())
+            if choice == sep:
+                break
+            utt.append(choice)
+            token = torch.tensor([choice])
+        utterance = self.tokenizer.decode([self.cfg.vocab[i] for i in utt]).strip()
+        utterance = utterance[:1].upper() + utterance[1:]
+        return Decision(self.trie.labels[tuple(cmd)], utterance, t_prefill, t_cmd, time.perf_counter() - t0,
+                        len(cmd) + 1, len(utt) + 1)

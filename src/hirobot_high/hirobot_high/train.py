@@ -1,0 +1,86 @@
+"""Train the high-level VLM on p_gen conversations at demo frames. Resumable, DDP-ready.
+
+  python -m hirobot_high.train --demos demos --out checkpoints/high
+  python -m hirobot_high.train --demos demos --out checkpoints/high_no_synthetic --no-synthetic   (ablation)
+  torchrun --nproc-per-node 2 -m hirobot_high.train ...
+
+One model for the three domains. Same recipe as the low level (hirobot_common.training): AdamW
+(0.9, 0.95), no weight decay, clip 1, EMA 0.999, warm-up then constant. The checkpoint stores the
+sub-vocabulary and each domain's skill vocabulary (what the command decoder may emit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+import torch.distributed as dist
+
+from hirobot_common.checkpoint import save_checkpoint
+from hirobot_common.training import distributed_setup, train
+from hirobot_sim.scene import DOMAINS
+
+from .configuration_hi_vlm import HiVLMConfig
+from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder
+from .modeling_hi_vlm import HiVLM
+from .pgen import CLARIFY, Generator
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", required=True, help="folder of episode bags (hirobot demos generate)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--domains", default=",".join(DOMAINS))
+    ap.add_argument("--episodes", type=int, default=0, help="at most N episodes per domain (0: all)")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--batch-size", type=int, default=32, help="per process")
+    ap.add_argument("--no-synthetic", action="store_true", help="ablation: labelled segments only, no p_gen")
+    ap.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
+    ap.add_argument("--log-every", type=int, default=50)
+    ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    world, rank, device = distributed_setup()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed + rank)
+    overrides = json.loads(args.config)
+    size = overrides.get("image_size", HiVLMConfig.image_size)
+    domains = args.domains.split(",")
+    examples, frames, n_episodes = demo_conversations(args.demos, domains, size, Generator(seed=args.seed),
+                                                      synthetic=not args.no_synthetic,
+                                                      episodes_per_domain=args.episodes, seed=args.seed)
+    if not examples:
+        print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
+        return 2
+    skills = {d: domain_skills(d) for d in domains}
+    texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
+    texts += [s for labels in skills.values() for s in labels]
+    vocab = build_vocab(texts)
+    cfg = HiVLMConfig(vocab=vocab, **overrides)
+    word_vectors = encoder().word.weight[torch.tensor(vocab)].detach()
+    model = HiVLM(cfg, word_vectors)
+    data = Conversations(examples, frames, cfg)
+    if rank == 0:
+        params = sum(p.numel() for p in model.parameters())
+        print(f"{n_episodes} episodes, {len(examples)} conversations, vocabulary {len(vocab)}, "
+              f"{params / 1e6:.2f} M parameters, {world} process(es)", file=sys.stderr)
+
+    def save(ema, step):
+        save_checkpoint(ema, args.out, "hi_vlm", meta={"step": step, "episodes": n_episodes, "skills": skills,
+                                                       "synthetic": not args.no_synthetic, "examples": len(examples)})
+
+    train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
+          log_every=args.log_every, save_every=args.save_every, collate_fn=collate, title="next-token loss",
+          world=world, rank=rank, device=device)
+    if world > 1:
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

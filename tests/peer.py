@@ -180,7 +180,12 @@ def listen(args) -> int:
             t = time.time_ns()
             msg = deserialize_message(bytes(data), cls)
             row = {"t": t, "sha": digest(msg), "n": len(data)}
-            if args.type == "hirobot_msgs/msg/ActionChunk":
+            if args.type == "hirobot_msgs/msg/Command":
+                row.update(skill=msg.skill, trigger=msg.trigger, seq=msg.seq, user_text=msg.user_text,
+                           utterance=msg.utterance)
+            elif args.type == "hirobot_msgs/msg/Utterance":
+                row.update(text=msg.text, command_seq=msg.command_seq)
+            elif args.type == "hirobot_msgs/msg/ActionChunk":
                 row.update(horizon=msg.horizon, action_dim=msg.action_dim, size=len(msg.data), command=msg.command,
                            finite=bool(np.isfinite(np.asarray(msg.data)).all()))
             out.write(json.dumps(row) + "\n")

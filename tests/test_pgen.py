@@ -1,52 +1,98 @@
-"""p_gen: synthetic interactions are consistent with the task oracle, cover the scenario types, and
-keep held-out phrasing families out of training."""
+"""p_gen and the task oracle: labels are the oracle's, every scenario type is produced, held-out
+phrasing families never reach training, and the hand-written test set is valid and unlike the templates."""
 
 from __future__ import annotations
 
+import collections
+import json
+import pathlib
+
 import pytest
 
+from hirobot_high import pgen
+from hirobot_high.data import domain_skills
+from hirobot_high.intent import acceptable_commands, apply_intent, next_command, remaining_steps
 from hirobot_high.pgen import SCENARIOS, Generator
-from hirobot_sim.expert import plan
 from hirobot_sim.scene import DOMAINS, sample_layout
-from hirobot_sim.tasks import TaskSpec
+
+HANDWRITTEN = pathlib.Path(__file__).parent / "data" / "handwritten_interactions.jsonl"
+
+
+def walk(gen: Generator, domain: str, seeds=range(6), evaluation=False):
+    """Examples at every step of each seed's plan for a task the layout supports."""
+    for seed in seeds:
+        layout = sample_layout(domain, seed)
+        spec, _ = apply_intent(layout, {"base": gen.prompts(layout, [])[0]}, [])
+        steps = remaining_steps(layout, spec, [])
+        for k in range(len(steps)):
+            yield layout, steps[:k], gen.moment_examples(layout, steps[:k], evaluation)
 
 
 @pytest.mark.parametrize("domain", DOMAINS)
-def test_every_label_is_the_oracles_next_command(domain):
-    gen = Generator(seed=1)
+def test_labels_are_the_oracles_and_commands_are_skills(domain):
+    skills = set(domain_skills(domain))
     checked = 0
-    for seed in range(5):
-        layout = sample_layout(domain, seed)
-        labels = [s[0] for s in plan(layout, TaskSpec.from_dict(gen.examples(layout, [])[0].task))]
-        for done_k in range(len(labels)):
-            for ex in gen.examples(layout, labels[:done_k]):
-                if not ex.task:
-                    assert ex.command == "go back to home position"
-                    continue
-                oracle = [s[0] for s in plan(layout, TaskSpec.from_dict(ex.task))]
-                expected = next((lab for lab in oracle if lab not in labels[:done_k]), "go back to home position")
-                assert ex.command == expected, ex
-                checked += 1
-    assert checked > 20
+    for layout, done, examples in walk(Generator(seed=1), domain):
+        for ex in examples:
+            assert ex.command == next_command(layout, ex.intent, done), ex
+            assert ex.command in ex.acceptable and set(ex.acceptable) <= skills, ex
+            assert (ex.utterance != "") == (ex.turns[-1][0] == "user"), ex  # answer fresh words, only those
+            checked += 1
+    assert checked > 100
 
 
-def test_scenarios_and_responses_are_covered_and_recorded():
+def test_oracle_follows_the_words():
+    layout = sample_layout("table_bussing", 1004)  # white take-out container, black spoon, white bowl, blue cup
+    everything = acceptable_commands(layout, {"base": "bus_all"}, [])
+    assert "pick up the white bowl" in everything
+    no_bowl = acceptable_commands(layout, {"base": "bus_all", "ops": [["without", "bowl"]]}, [])
+    assert "pick up the white bowl" not in no_bowl and no_bowl
+    assert acceptable_commands(layout, {"base": "only_trash"}, []) == ["pick up the white take-out container"]
+    assert acceptable_commands(layout, {"base": "bus_all", "ops": [["pause"]]}, []) == ["go back to home position"]
+    resumed = acceptable_commands(layout, {"base": "bus_all", "ops": [["pause"], ["resume"]]}, [])
+    assert resumed == everything
+    # holding the bowl under "only the trash", told it is not trash: it goes to the bussing box
+    held = acceptable_commands(layout, {"base": "only_trash", "ops": [["correct_held"]]}, ["pick up the white bowl"])
+    assert held == ["put the bowl in the bussing box"]
+    # "that's all" after one object: nothing more is picked
+    done = ["pick up the white take-out container", "put the take-out container in the trash bin"]
+    assert acceptable_commands(layout, {"base": "bus_all", "ops": [["finish"]]}, done) == ["go back to home position"]
+
+
+def test_every_scenario_and_response_type_is_generated():
+    seen = collections.Counter()
     gen = Generator(seed=2)
-    seen = set()
     for domain in DOMAINS:
-        for seed in range(10):
-            for ex in gen.examples(sample_layout(domain, seed), []):
-                assert ex.scenario in SCENARIOS and ex.user_text and ex.command
-                seen.add((ex.scenario, ex.response))
-    scenarios = {s for s, _ in seen}
-    assert {"task_prompt", "negative_task", "specific_constraint", "implicit_request", "stop"} <= scenarios
-    assert {"confirmation", "error_handling"} <= {r for _, r in seen}
+        for _, _, examples in walk(gen, domain, seeds=range(12)):
+            seen.update((ex.scenario, ex.response) for ex in examples)
+    assert {s for s, _ in seen} == set(SCENARIOS)
+    assert {"confirmation", "clarification", "error_handling", "none"} == {r for _, r in seen}
 
 
 def test_held_out_families_never_reach_training():
     gen = Generator(seed=3, held_out=("casual",))
-    train = [ex for d in DOMAINS for s in range(8) for ex in gen.examples(sample_layout(d, s), [])]
-    held = [ex for d in DOMAINS for s in range(8) for ex in gen.examples(sample_layout(d, s), [], evaluation=True)]
+    train = [ex for d in DOMAINS for _, _, exs in walk(gen, d) for ex in exs]
+    held = [ex for d in DOMAINS for _, _, exs in walk(gen, d, evaluation=True) for ex in exs]
     assert train and held
     assert all(ex.family != "casual" for ex in train) and all(ex.family == "casual" for ex in held)
-    assert not {ex.user_text for ex in train} & {ex.user_text for ex in held}
+    train_words = {t[1] for ex in train for t in ex.turns if t[0] == "user"}
+    held_words = {ex.turns[-1][1] for ex in held if ex.turns[-1][0] == "user" and ex.response != "none"}
+    assert held_words and not (held_words - {""}) & train_words
+
+
+def test_handwritten_set_is_valid_and_unlike_the_templates():
+    rows = [json.loads(line) for line in HANDWRITTEN.read_text().splitlines()]
+    assert len(rows) >= 100
+    templates = set()
+    for table in [*pgen.PROMPTS.values(), pgen.CONSTRAINTS, pgen.NEGATIVE, pgen.ADDITION, pgen.CORRECTION,
+                  pgen.STOP, pgen.PAUSE, pgen.CONTINUE, pgen.UNCLEAR]:
+        for fams in (table.values() if "plain" not in table else [table]):
+            for phrasings in fams.values():
+                templates.update(p.split("{")[0].strip().lower() for p in phrasings)
+    for row in rows:
+        layout = sample_layout(row["domain"], row["seed"])
+        assert acceptable_commands(layout, row["intent"], []), row  # the intent applies to that layout
+        for words in row["said"]:
+            assert words.lower() not in templates, words
+    assert {r["scenario"] for r in rows} >= {"task_prompt", "negative_task", "specific_constraint", "implicit_request",
+                                            "situated_correction", "addition", "stop", "pause", "continue", "unclear"}

@@ -16,5 +16,5 @@ setup(
     maintainer_email="dev@hirobot.invalid",
     description="High-level policy of Hi Robot: a small VLM that turns prompts, images and interjections into atomic commands and utterances.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": ["high_level = hirobot_high.node:main"]},
 )

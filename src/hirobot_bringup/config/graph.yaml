@@ -15,6 +15,10 @@ nodes:
     package: hirobot_low
     executable: low_level
     enabled: false          # until the domain's checkpoint has been trained (issue 4)
+  - name: high_level
+    package: hirobot_high
+    executable: high_level
+    enabled: false          # until the high-level checkpoint ships (issue 5)
   - name: console
     package: hirobot_bringup
     executable: console

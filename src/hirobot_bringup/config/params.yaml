@@ -15,6 +15,15 @@ low_level:
     threads: 1                # torch threads
     max_image_age: 0.5        # seconds; older camera frames count as missing
 
+high_level:
+  ros__parameters:
+    domain: table_bussing     # must match robot_bridge's
+    checkpoint: checkpoints/high
+    method: vlm               # vlm | zero_shot (the zero-shot language-model baseline)
+    period: 1.0               # seconds between periodic re-plans (user messages re-plan at once)
+    threads: 1
+    max_image_age: 1.0
+
 console:
   ros__parameters: {}
 

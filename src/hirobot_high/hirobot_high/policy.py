@@ -67,8 +67,9 @@ class HighLevelRunner:
         from .data import encoder
         self.tokenizer = encoder().tokenizer
 
-    def decide(self, image, turns: list) -> Decision:
-        """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first."""
+    def decide(self, image, turns: list, on_command=None) -> Decision:
+        """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first.
+        ``on_command(label)`` is called as soon as the command is decoded, before the utterance."""
         t0 = time.perf_counter()
         item = encode_turns(turns, self.cfg)
         batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
@@ -90,6 +91,8 @@ class HighLevelRunner:
             cmd.append(choice)
             token = torch.tensor([choice])
         t_cmd = time.perf_counter() - t0
+        if on_command is not None:
+            on_command(self.trie.labels[tuple(cmd)])
         utt = []
         token = torch.tensor([sep])
         for _ in range(self.cfg.max_utterance_tokens):

@@ -1,0 +1,133 @@
+"""Instruction accuracy (IA) of a high level: is its command consistent with the user's words and the
+state, as the task oracle judges it (intent.acceptable_commands)?
+
+Two test sets, both on held-out demo episodes (seeds 1000+, layouts never trained on):
+  synthetic    p_gen conversations in the held-out phrasing family ("casual"), at held-out demo frames
+  handwritten  tests/data/handwritten_interactions.jsonl: 105 prompts and interjections written by
+               hand, unlike the generator's templates; the conversation is played turn by turn with
+               the policy's own answers, as the node would.
+
+  python -m hirobot_high.evaluate --checkpoint checkpoints/high --demos demos_heldout [--method zero_shot]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import pathlib
+import sys
+
+from hirobot_sim.episodes import DemoDataset
+from hirobot_sim.expert import plan
+from hirobot_sim.scene import DOMAINS, sample_layout
+
+from .configuration_hi_vlm import OVERVIEW_CAMERA
+from .data import MARGIN_STEPS, build_examples, domain_skills
+from .intent import acceptable_commands
+from .pgen import Generator
+
+HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "handwritten_interactions.jsonl"
+
+
+def make_policy(method: str, checkpoint: str | None, domain: str):
+    if method == "zero_shot":
+        from .baselines import ZeroShotHighLevel
+        return ZeroShotHighLevel(domain_skills(domain))
+    from .policy import HighLevelRunner
+    return HighLevelRunner(checkpoint, domain)
+
+
+def planned_segments(ep) -> list:
+    layout = sample_layout(ep.domain, ep.seed)
+    planned = {s[0] for s in plan(layout, ep.task)}
+    return [s for s in ep.segments if s["label"] in planned]
+
+
+def frame_in(ep, segment) -> int:
+    """The camera frame in the middle of a skill segment."""
+    lo, hi = segment["start"] + MARGIN_STEPS, max(segment["start"] + MARGIN_STEPS, segment["end"] - MARGIN_STEPS)
+    return min((lo + hi) // 2 // 5, len(ep.image_steps) - 1)
+
+
+def _tally(rows: list) -> dict:
+    per = collections.defaultdict(lambda: [0, 0])
+    for r in rows:
+        per[r["scenario"]][0] += r["correct"]
+        per[r["scenario"]][1] += 1
+    return {"ia": sum(r["correct"] for r in rows) / max(len(rows), 1), "n": len(rows),
+            "per_scenario": {k: round(v[0] / v[1], 3) for k, v in sorted(per.items())},
+            "per_scenario_n": {k: v[1] for k, v in sorted(per.items())}}
+
+
+def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int = 7) -> dict:
+    ds = DemoDataset(demos, domain=domain)
+    rows = []
+    for i in range(min(episodes, len(ds))):
+        ep = ds.episode(i)
+        images = ep.images[OVERVIEW_CAMERA[domain]]
+        for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
+            d = policy.decide(images[ex.frame], ex.turns)
+            rows.append({"scenario": ex.scenario, "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
+                         "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
+                         "episode": ep.name, "frame": ex.frame})
+    return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
+
+
+def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
+    ds = DemoDataset(demos, domain=domain)
+    by_seed = {int(p.name.rsplit("_", 1)[1]): i for i, p in enumerate(ds.paths)}
+    rows = []
+    for line in pathlib.Path(path).read_text().splitlines():
+        item = json.loads(line)
+        if item["domain"] != domain:
+            continue
+        if item["seed"] not in by_seed:
+            raise FileNotFoundError(f"held-out episode {domain} seed {item['seed']} is not in {demos}: "
+                                    f"generate it with `hirobot demos generate --domain {domain} --first-seed 1000`")
+        ep = ds.episode(by_seed[item["seed"]])
+        layout = sample_layout(domain, ep.seed)
+        segs = planned_segments(ep)
+        k = min(item["done"], len(segs) - 1)
+        done = [s["label"] for s in segs[:k]]
+        image = ep.images[OVERVIEW_CAMERA[domain]][frame_in(ep, segs[k])]
+        turns = [["user", item["said"][0]]]
+        d = policy.decide(image, turns)
+        if d.utterance:
+            turns.append(["robot", d.utterance])
+        turns += [["command", c] for c in done]
+        for words in item["said"][1:]:
+            turns.append(["user", words])
+            d = policy.decide(image, turns)
+            if d.utterance:
+                turns.append(["robot", d.utterance])
+            turns.append(["command", d.command])
+        ok = acceptable_commands(layout, item["intent"], done)
+        rows.append({"scenario": item["scenario"], "correct": d.command in ok, "said": item["said"],
+                     "command": d.command, "expected": ok, "utterance": d.utterance})
+    return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--method", default="vlm", choices=["vlm", "zero_shot"])
+    ap.add_argument("--demos", required=True, help="held-out demo episodes (seeds 1000+)")
+    ap.add_argument("--domains", default=",".join(DOMAINS))
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--out")
+    args = ap.parse_args(argv)
+    report = {}
+    for domain in args.domains.split(","):
+        policy = make_policy(args.method, args.checkpoint, domain)
+        report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
+                          "handwritten": evaluate_handwritten(policy, args.demos, domain)}
+        for name, r in report[domain].items():
+            print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}", file=sys.stderr)
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

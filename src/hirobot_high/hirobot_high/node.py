@@ -1,0 +1,174 @@
+"""The high-level node: overview camera + the user's words -> Command (and Utterance) for the low level.
+
+Subscribes /hirobot/camera/<overview>/image_raw, /hirobot/prompt and /hirobot/interjection (std_msgs/
+String). Reruns every ``period`` seconds and at once when the user says something; if an inference is
+running then, the next one starts as soon as it ends, with the newest conversation (requests do not
+queue up). Publishes /hirobot/command as soon as the command is decoded, then the robot's words on
+/hirobot/utterance (the low level never sees them). The conversation (the user's words, the robot's
+answers, the commands issued) is the model's memory; a new prompt starts a new one.
+
+Unusable user text (empty, over-long, not UTF-8) is answered with a clarification and does not
+change the command. ``method: zero_shot`` runs the zero-shot language-model baseline instead.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import threading
+import time
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from hirobot_common import topics
+from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
+from hirobot_common.text import UserTextError, clean_user_text
+from hirobot_msgs.msg import Command, Utterance
+
+from .configuration_hi_vlm import OVERVIEW_CAMERA
+from .pgen import CLARIFY
+
+
+class HighLevelNode(Node):
+    def __init__(self):
+        super().__init__("high_level")
+        self.declare_parameter("domain", "table_bussing")
+        self.declare_parameter("checkpoint", "checkpoints/high")
+        self.declare_parameter("method", "vlm")          # vlm | zero_shot
+        self.declare_parameter("period", 1.0)
+        self.declare_parameter("threads", 1)
+        self.declare_parameter("max_image_age", 1.0)
+        p = self.get_parameter
+        self.domain = str(p("domain").value)
+        if self.domain not in OVERVIEW_CAMERA:
+            raise ValueError(f"unknown domain {self.domain!r}; known: {', '.join(OVERVIEW_CAMERA)}")
+        method = str(p("method").value)
+        if method == "zero_shot":
+            from .baselines import ZeroShotHighLevel
+            from .data import domain_skills
+            self.policy = ZeroShotHighLevel(domain_skills(self.domain), threads=int(p("threads").value))
+        elif method == "vlm":
+            from .policy import HighLevelRunner
+            checkpoint = pathlib.Path(p("checkpoint").value)
+            if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
+                checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint
+            self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value))
+        else:
+            raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
+        self.period = float(p("period").value)
+        self.max_image_age = float(p("max_image_age").value)
+        self.camera = OVERVIEW_CAMERA[self.domain]
+        self.image: tuple[float, object, np.ndarray] | None = None   # (received, stamp, rgb)
+        self.turns: list[list[str]] = []
+        self.pending: tuple[int, str] | None = None                   # the trigger not yet acted on
+        self.seq = 0
+        self.last_skill = ""
+        self.lock = threading.Lock()
+        self.wake = threading.Event()
+        self.stop = threading.Event()
+        self._throttle = Throttle()
+        safe_subscription(self, Image, topics.camera(self.camera), self.on_image,
+                          QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT))
+        safe_subscription(self, String, topics.PROMPT, lambda m: self.on_user(m, Command.TRIGGER_PROMPT), 10)
+        safe_subscription(self, String, topics.INTERJECTION, lambda m: self.on_user(m, Command.TRIGGER_INTERJECTION), 10)
+        self.command_pub = self.create_publisher(Command, topics.COMMAND, 10)
+        self.utterance_pub = self.create_publisher(Utterance, topics.UTTERANCE, 10)
+        self.worker = threading.Thread(target=self.run, daemon=True)
+        self.worker.start()
+        self.get_logger().info(f"high level ready: {method} on {self.domain}, camera {self.camera}, "
+                               f"every {self.period:.1f} s and on every user message")
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_image(self, msg: Image) -> None:
+        if msg.encoding not in ("rgb8", "bgr8") or msg.height * msg.width * 3 != len(msg.data) or not msg.height:
+            if self._throttle.ready("img"):
+                self.get_logger().warning(f"ignored a {msg.width}x{msg.height} {msg.encoding} image: need rgb8/bgr8")
+            return
+        img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
+        self.image = (time.monotonic(), msg.header.stamp, img[..., ::-1] if msg.encoding == "bgr8" else img)
+
+    def on_user(self, msg: String, trigger: int) -> None:
+        try:
+            text = clean_user_text(msg.data)
+        except UserTextError as exc:
+            self.get_logger().warning(f"unusable user text ({exc}): asking again")
+            self.say(CLARIFY, self.seq)
+            return
+        self.get_logger().info(f"user: {text}")
+        with self.lock:
+            if trigger == Command.TRIGGER_PROMPT:
+                self.turns = []  # a new task: a new conversation
+            self.turns.append(["user", text])
+            self.pending = (trigger, text)
+        self.wake.set()
+
+    # -- the decision loop (a worker thread: the executor keeps receiving while it thinks) ---
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self.wake.wait(timeout=self.period)
+            self.wake.clear()
+            if self.stop.is_set():
+                return
+            try:
+                self.decide_once()
+            except Exception as exc:  # noqa: BLE001 - one failed inference must not end the loop
+                if self._throttle.ready("infer"):
+                    self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}")
+
+    def decide_once(self) -> None:
+        with self.lock:
+            if not self.turns:
+                return  # no task yet
+            turns = [list(t) for t in self.turns]
+            trigger, user_text = self.pending or (Command.TRIGGER_PERIODIC, "")
+            self.pending = None
+        if self.image is None or time.monotonic() - self.image[0] > self.max_image_age:
+            if self._throttle.ready("cam"):
+                self.get_logger().warning(f"no recent image from {self.camera}: not deciding")
+            with self.lock:
+                self.pending = self.pending or ((trigger, user_text) if user_text else None)
+            return
+        _, stamp, image = self.image
+
+        def publish(skill: str) -> None:  # as soon as the command is decoded: the utterance can wait
+            self.seq += 1
+            cmd = Command(seq=self.seq, skill=skill, trigger=trigger, user_text=user_text)
+            cmd.stamp = stamp
+            self.command_pub.publish(cmd)
+
+        decision = self.policy.decide(image, turns, on_command=publish)
+        with self.lock:
+            if decision.utterance:
+                self.turns.append(["robot", decision.utterance])
+            if decision.command != self.last_skill:
+                self.turns.append(["command", decision.command])
+            self.last_skill = decision.command
+        if decision.utterance:
+            self.say(decision.utterance, self.seq)
+        if trigger != Command.TRIGGER_PERIODIC or decision.command != getattr(self, "_logged", ""):
+            self._logged = decision.command
+            self.get_logger().info(f"command {self.seq}: {decision.command!r}"
+                                   + (f", says {decision.utterance!r}" if decision.utterance else "")
+                                   + f" ({decision.total_s * 1000:.0f} ms)")
+
+    def say(self, text: str, seq: int) -> None:
+        msg = Utterance(text=text, command_seq=seq)
+        msg.stamp = self.get_clock().now().to_msg()
+        self.utterance_pub.publish(msg)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.wake.set()
+        self.worker.join(timeout=5.0)
+
+
+def main(args=None):
+    return spin_node(HighLevelNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

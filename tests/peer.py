@@ -170,6 +170,58 @@ def joint_state(args) -> int:
     return 0
 
 
+def utterance(args) -> int:
+    """Publish hirobot_msgs/Utterance messages (what the high level says), ``--pause`` s apart."""
+    from hirobot_msgs.msg import Utterance
+
+    with ros_context():
+        node = rclpy.create_node("test_speaker")
+        pub = node.create_publisher(Utterance, "/hirobot/utterance", 10)
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        time.sleep(0.3)
+        for i, text in enumerate(args.texts):
+            pub.publish(Utterance(text=text, command_seq=i + 1))
+            time.sleep(args.pause)
+        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=3))
+        node.destroy_node()
+    return 0
+
+
+def publish_audio(args) -> int:
+    """Publish WAV files (16 kHz mono) as 0.1 s hirobot_msgs/AudioChunk blocks, ``--gap`` s of quiet
+    between them, ``--speed`` times faster than real time; logs when each file ended to --log."""
+    import wave
+
+    from hirobot_msgs.msg import AudioChunk
+
+    with ros_context():
+        node = rclpy.create_node("test_audio")
+        pub = node.create_publisher(AudioChunk, "/hirobot/audio/in", 100)
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        time.sleep(0.5)
+        log = open(args.log, "w", buffering=1) if args.log else None
+        rng = np.random.default_rng(0)
+        for path in args.wavs:
+            with wave.open(path) as w:
+                rate = w.getframerate()
+                x = np.frombuffer(w.readframes(w.getnframes()), np.int16)
+            quiet = (rng.normal(0, args.floor, int(rate * args.gap))).astype(np.int16)
+            x = np.concatenate([x, quiet])
+            block = rate // 10
+            for i in range(0, len(x), block):
+                pub.publish(AudioChunk(sample_rate=rate, channels=1, samples=x[i:i + block].tolist()))
+                time.sleep(0.1 / args.speed)
+            if log:
+                log.write(json.dumps({"wav": path, "t": time.time_ns()}) + "\n")
+        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+        node.destroy_node()
+    return 0
+
+
 def listen(args) -> int:
     with ros_context():
         node = rclpy.create_node("test_listener")
@@ -223,6 +275,19 @@ def main(argv=None) -> int:
     p.add_argument("--seq", type=int, default=1)
     p.add_argument("--wait", type=float, default=10.0)
     p.set_defaults(func=command)
+    p = sub.add_parser("utterance")
+    p.add_argument("texts", nargs="+")
+    p.add_argument("--pause", type=float, default=0.5)
+    p.add_argument("--wait", type=float, default=10.0)
+    p.set_defaults(func=utterance)
+    p = sub.add_parser("publish-audio")
+    p.add_argument("wavs", nargs="+")
+    p.add_argument("--gap", type=float, default=0.8)
+    p.add_argument("--floor", type=float, default=30.0, help="std of the quiet between files (int16 units)")
+    p.add_argument("--speed", type=float, default=4.0)
+    p.add_argument("--wait", type=float, default=10.0)
+    p.add_argument("--log")
+    p.set_defaults(func=publish_audio)
     p = sub.add_parser("joint-state")
     p.add_argument("--positions", required=True, help="comma-separated, e.g. 0,0,nan")
     p.add_argument("--seconds", type=float, default=5.0)

@@ -10,6 +10,10 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>hirobot_common</exec_depend>
   <exec_depend>hirobot_msgs</exec_depend>
+  <exec_depend>hirobot_high</exec_depend>
+  <exec_depend>hirobot_sim</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>espeak-ng</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

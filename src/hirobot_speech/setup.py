@@ -16,5 +16,9 @@ setup(
     maintainer_email="dev@hirobot.invalid",
     description="Speech for hirobot: offline speech-to-text for interjections and text-to-speech for the robot's utterances.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "speech_to_text = hirobot_speech.nodes:stt_main",
+        "text_to_speech = hirobot_speech.nodes:tts_main",
+        "microphone = hirobot_speech.nodes:microphone_main",
+    ]},
 )

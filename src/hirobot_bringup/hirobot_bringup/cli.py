@@ -277,6 +277,50 @@ def cmd_demos(args) -> int:
     return demos_main(args.demo_args)
 
 
+def cmd_listen(args) -> int:
+    """Transcribe a WAV file with the speech-to-text engine, as the speech_to_text node would."""
+    from hirobot_speech.audio import AudioError, read_wav
+    from hirobot_speech.nodes import scene_object_names
+    from hirobot_speech.stt import expected_phrases, make_engine
+
+    try:
+        audio = read_wav(args.wav)
+    except (AudioError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    names = scene_object_names(args.domain, args.seed) if args.domain else None
+    text, confidence = make_engine(args.engine, expected_phrases(names)).transcribe(audio)
+    if not text or confidence < args.min_confidence:
+        print(f"not understood (best guess {text!r}, confidence {confidence:.2f})", file=sys.stderr)
+        return EXIT_FAIL
+    print(text)
+    print(f"confidence {confidence:.2f}", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_speak(args) -> int:
+    """Synthesize speech; write a WAV file and/or play it."""
+    from hirobot_speech.audio import write_wav
+    from hirobot_speech.tts import make_engine
+
+    try:
+        audio = make_engine(args.engine, voice=args.voice).synthesize(" ".join(args.text))
+    except (FileNotFoundError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    if args.wav:
+        write_wav(args.wav, audio)
+        print(f"wrote {args.wav} ({len(audio) / 16000:.1f} s)")
+    else:
+        try:
+            import sounddevice
+            sounddevice.play(audio, 16000, blocking=True)
+        except Exception as exc:  # noqa: BLE001 - no PortAudio or no device
+            print(f"error: cannot play ({exc}); use --wav FILE", file=sys.stderr)
+            return EXIT_FAIL
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     from hirobot_common import topics as t
 
@@ -334,6 +378,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = bag.add_parser("reindex", help="repair a bag whose recorder was killed")
     p.add_argument("bag")
     p.set_defaults(func=cmd_bag_reindex)
+
+    p = sub.add_parser("listen", help="transcribe speech from a WAV file (what the robot would hear)")
+    p.add_argument("--wav", required=True, help="16-bit PCM WAV, any rate (resampled to 16 kHz mono)")
+    p.add_argument("--domain", default="", help="bias to this scene's objects (with --seed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--engine", default="pocketsphinx")
+    p.add_argument("--min-confidence", type=float, default=0.4)
+    p.set_defaults(func=cmd_listen)
+    p = sub.add_parser("speak", help="say something with text-to-speech (to the sound device or a WAV file)")
+    p.add_argument("text", nargs="+")
+    p.add_argument("--wav", help="write a WAV file instead of playing")
+    p.add_argument("--voice", default="en-us", help="espeak-ng voice, e.g. en-us, en-gb")
+    p.add_argument("--engine", default="espeak-ng")
+    p.set_defaults(func=cmd_speak)
 
     p = sub.add_parser("reset", help="start a new episode on the robot bridge (domain, seed, task)")
     p.add_argument("--domain", default="", help="table_bussing | sandwich | grocery (default: keep)")

@@ -71,12 +71,14 @@ class Throttle:
         return False
 
 
-def safe_subscription(node: Node, msg_class: Type, topic: str, callback: Callable, qos: QoSProfile | int):
+def safe_subscription(node: Node, msg_class: Type, topic: str, callback: Callable, qos: QoSProfile | int,
+                      on_malformed: Callable | None = None):
     """Subscribe so that no single message can kill the node.
 
     rclpy deserializes inside the executor, where a bad message (say a std_msgs/String that is not
     UTF-8) raises out of ``spin`` and ends the process. We take the raw bytes, deserialize ourselves,
-    and log and drop what fails, as well as anything the callback itself raises.
+    and log and drop what fails (``on_malformed(exc)`` is told, e.g. to ask the user again), as well
+    as anything the callback itself raises.
     """
     throttle = Throttle()
 
@@ -86,6 +88,8 @@ def safe_subscription(node: Node, msg_class: Type, topic: str, callback: Callabl
         except Exception as exc:  # noqa: BLE001 - any decoding failure means: drop this message
             if throttle.ready():
                 node.get_logger().error(f"dropped a malformed message on {topic} ({len(data)} bytes): {exc}")
+            if on_malformed is not None:
+                on_malformed(exc)
             return
         try:
             callback(msg)

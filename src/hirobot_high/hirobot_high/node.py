@@ -73,8 +73,9 @@ class HighLevelNode(Node):
         self._throttle = Throttle()
         safe_subscription(self, Image, topics.camera(self.camera), self.on_image,
                           QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT))
-        safe_subscription(self, String, topics.PROMPT, lambda m: self.on_user(m, Command.TRIGGER_PROMPT), 10)
-        safe_subscription(self, String, topics.INTERJECTION, lambda m: self.on_user(m, Command.TRIGGER_INTERJECTION), 10)
+        for topic, trigger in ((topics.PROMPT, Command.TRIGGER_PROMPT), (topics.INTERJECTION, Command.TRIGGER_INTERJECTION)):
+            safe_subscription(self, String, topic, lambda m, t=trigger: self.on_user(m, t), 10,
+                              on_malformed=lambda exc: self.say(CLARIFY, self.seq))
         self.command_pub = self.create_publisher(Command, topics.COMMAND, 10)
         self.utterance_pub = self.create_publisher(Utterance, topics.UTTERANCE, 10)
         self.worker = threading.Thread(target=self.run, daemon=True)

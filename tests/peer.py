@@ -235,6 +235,8 @@ def listen(args) -> int:
             if args.type == "hirobot_msgs/msg/Command":
                 row.update(skill=msg.skill, trigger=msg.trigger, seq=msg.seq, user_text=msg.user_text,
                            utterance=msg.utterance)
+            elif args.type == "std_msgs/msg/String":
+                row.update(text=msg.data)
             elif args.type == "hirobot_msgs/msg/Utterance":
                 row.update(text=msg.text, command_seq=msg.command_seq)
             elif args.type == "hirobot_msgs/msg/ActionChunk":

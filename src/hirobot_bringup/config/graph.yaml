@@ -19,6 +19,18 @@ nodes:
     package: hirobot_high
     executable: high_level
     enabled: false          # until the high-level checkpoint ships (issue 5)
+  - name: text_to_speech
+    package: hirobot_speech
+    executable: text_to_speech
+    enabled: false
+  - name: speech_to_text
+    package: hirobot_speech
+    executable: speech_to_text
+    enabled: false
+  - name: microphone
+    package: hirobot_speech
+    executable: microphone
+    enabled: false
   - name: console
     package: hirobot_bringup
     executable: console

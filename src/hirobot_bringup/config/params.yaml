@@ -24,6 +24,25 @@ high_level:
     threads: 1
     max_image_age: 1.0
 
+text_to_speech:
+  ros__parameters:
+    engine: espeak-ng
+    voice: en-us
+    wav_dir: ""               # "" = no WAV files; else one file per utterance here
+    play: true                # to the sound device, when there is one
+
+speech_to_text:
+  ros__parameters:
+    engine: pocketsphinx
+    min_confidence: 0.2       # below it: nothing is published (logged as not understood)
+    output_topic: /hirobot/interjection
+    domain: ""                # scene to expect before the first episode status
+    seed: 0
+
+microphone:
+  ros__parameters:
+    device: ""                # "" = the default input device
+
 console:
   ros__parameters: {}
 

@@ -321,6 +321,18 @@ def cmd_speak(args) -> int:
     return EXIT_OK
 
 
+def cmd_demo(args) -> int:
+    from .demo import run
+
+    return run(args)
+
+
+def cmd_eval(args) -> int:
+    from hirobot_high.closed_loop import main as eval_main
+
+    return eval_main(args.eval_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from hirobot_common import topics as t
 
@@ -379,12 +391,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.set_defaults(func=cmd_bag_reindex)
 
+    p = sub.add_parser("demo", help="the live demo: whole graph, a scripted conversation, bag + MP4 + summary")
+    p.add_argument("--domain", default="table_bussing", choices=["table_bussing", "sandwich", "grocery"])
+    p.add_argument("--seed", type=int, default=1004, help="scene layout (default 1004, never trained on)")
+    p.add_argument("--seconds", type=float, default=40.0)
+    p.add_argument("--interactive", action="store_true", help="type the interjections yourself")
+    p.add_argument("--out", default="demo_output", help="folder for demo.mp4, the bag, speech WAVs, summary.json")
+    p.add_argument("--launch-arg", action="append", default=[], help="passed on to `hirobot launch`")
+    p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("eval", help="the paper's evaluation (IA, TP per method) in simulation", add_help=False)
+    p.add_argument("eval_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_eval)
+
     p = sub.add_parser("listen", help="transcribe speech from a WAV file (what the robot would hear)")
     p.add_argument("--wav", required=True, help="16-bit PCM WAV, any rate (resampled to 16 kHz mono)")
     p.add_argument("--domain", default="", help="bias to this scene's objects (with --seed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--engine", default="pocketsphinx")
-    p.add_argument("--min-confidence", type=float, default=0.4)
+    p.add_argument("--min-confidence", type=float, default=0.2)
     p.set_defaults(func=cmd_listen)
     p = sub.add_parser("speak", help="say something with text-to-speech (to the sound device or a WAV file)")
     p.add_argument("text", nargs="+")

@@ -45,7 +45,7 @@ class SpeechToTextNode(Node):
     def __init__(self):
         super().__init__("speech_to_text")
         self.declare_parameter("engine", "pocketsphinx")
-        self.declare_parameter("min_confidence", 0.4)
+        self.declare_parameter("min_confidence", 0.2)
         self.declare_parameter("output_topic", topics.INTERJECTION)
         self.declare_parameter("domain", "")   # the scene to expect until an episode status says otherwise
         self.declare_parameter("seed", 0)
@@ -58,7 +58,8 @@ class SpeechToTextNode(Node):
         self.jobs: queue.Queue = queue.Queue()
         self._throttle = Throttle()
         self.pub = self.create_publisher(String, str(p("output_topic").value), 10)
-        safe_subscription(self, AudioChunk, topics.AUDIO_IN, self.on_audio, 50)
+        # a deep queue: while an utterance is decoded the executor may lag, and audio must not be lost
+        safe_subscription(self, AudioChunk, topics.AUDIO_IN, self.on_audio, 3000)
         safe_subscription(self, EpisodeStatus, topics.EPISODE_STATUS, self.on_status, 10)
         self.worker = threading.Thread(target=self.run, daemon=True)
         self.worker.start()

@@ -5,8 +5,9 @@ ships (offline) over the phrases the robot expects: the interaction phrasings of
 with the current scene's object names (that is the bias toward the scene's vocabulary). It decodes
 twice: with a whole-phrase grammar (the answer: always one expected phrase) and with a bigram
 language model of the same phrases, which can also say something else. How well the two agree is the
-confidence: for speech the robot was not addressed with (off-topic talk, noise) the free decode
-wanders off the forced phrase, the confidence is low and the node publishes nothing.
+confidence (zero when no complete phrase fits at all): for speech the robot was not addressed with
+(off-topic talk, noise) no phrase fits or the free decode wanders off the forced one, and the node
+publishes nothing.
 """
 
 from __future__ import annotations
@@ -125,11 +126,11 @@ class PocketSphinxEngine:
     def transcribe(self, audio: np.ndarray) -> tuple[str, float]:
         """(text, confidence in [0, 1]) of 16 kHz int16 audio; ("", 0) when nothing was recognized."""
         forced = self._decode(self.grammar, audio)
-        if not forced:
-            return "", 0.0
+        if forced not in self.spoken:  # no complete phrase fits (the search ended inside one): not for us
+            return forced, 0.0
         free = self._decode(self.free, audio)
         agreement = difflib.SequenceMatcher(a=forced.split(), b=free.split()).ratio()
-        return self.spoken.get(forced, forced), agreement
+        return self.spoken[forced], agreement
 
 
 ENGINES = {"pocketsphinx": PocketSphinxEngine}

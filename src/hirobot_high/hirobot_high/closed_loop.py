@@ -1,0 +1,271 @@
+"""The paper's evaluation in simulation: whole hierarchical episodes with prompts and timed interjections.
+
+For each domain, method and held-out seed (1000+), a scenario's prompt starts the episode and its
+interjections arrive at set times (negative tasks, additions, stop, pause/continue). The loop runs
+the system as the ROS graph does, in simulated time: the high level every 1 s and at once on user
+words, the low level a chunk every 0.2 s, the robot at 50 Hz. Scored:
+  IA  every high-level prediction: is its command consistent with the words so far and the state?
+      (intent.acceptable_commands, on the state read from the simulator)
+  TP  the scorer's task progress on the task the words finally asked for (and its violations)
+Methods (the paper's): hi_robot (the VLM + low level), oracle (the task oracle as high level: the
+paper's expert human), zero_shot (language-model high level), flat (the low level given the user's
+words directly), hi_robot_no_synth (the VLM trained without p_gen). Results append to a JSONL file
+(resumable: finished episodes are skipped), episodes run in parallel processes.
+
+  hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import json
+import multiprocessing
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from hirobot_sim.expert import pick_label, place_label
+from hirobot_sim.scene import DOMAINS
+from hirobot_sim.tasks import score_world
+from hirobot_sim.world import CONTROL_HZ, World
+
+from .configuration_hi_vlm import OVERVIEW_CAMERA
+from .intent import HOME, IntentError, acceptable_commands, apply_intent, natural_destination
+
+METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "hi_robot_no_synth")
+HIGH_PERIOD_S = 1.0
+CHUNK_EVERY = 10          # control steps per low-level chunk (0.2 s)
+ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
+LOW_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}" for d in DOMAINS}
+HIGH_CHECKPOINTS = {"hi_robot": ROOT / "checkpoints" / "high", "hi_robot_no_synth": ROOT / "checkpoints" / "high_no_synthetic"}
+
+
+# --- scenarios: a prompt and timed interjections, each with what it does to the intent -----------------
+def scenarios(domain: str, layout) -> list[dict]:
+    """The evaluation prompts of a domain on one layout. Object names come from the layout, so every
+    interjection refers to something on the table."""
+    objs = layout.objects
+    last = objs[-1]
+    thing = f"{last.color} {last.kind}" if domain == "table_bussing" else last.kind
+    if domain == "table_bussing":
+        dish = next((o for o in objs if o.kind_info.category != "trash"), None)
+        out = [
+            {"name": "negative", "prompt": "clean up the table", "base": "bus_all",
+             "events": [(4.0, f"don't touch the {thing}", ["without", thing])]},
+            {"name": "stop", "prompt": "please bus the table", "base": "bus_all",
+             "events": [(12.0, "that's all, no more", ["finish"])]},
+            {"name": "pause_continue", "prompt": "clean up the table", "base": "bus_all",
+             "events": [(3.0, "wait", ["pause"]), (6.0, "ok, continue", ["resume"])]},
+        ]
+        if any(o.kind_info.category == "trash" for o in objs):
+            out.append({"name": "constraint_addition", "prompt": "clean up only the trash, not the dishes",
+                        "base": "only_trash",
+                        "events": [(8.0, f"also put away the {dish.color} {dish.kind}", ["add", f"{dish.color} {dish.kind}"])]
+                        if dish else []})
+        return out
+    if domain == "sandwich":
+        return [{"name": "constraint", "prompt": "make me a sandwich, I'm allergic to pickles", "base": "everything",
+                 "ops": [["without", "pickles"]], "events": [(20.0, "no cheese please", ["without", "cheese"])]},
+                {"name": "vegetarian_stop", "prompt": "make me a vegetarian sandwich", "base": "vegetarian",
+                 "events": [(25.0, "that's enough", ["finish"])]}]
+    return [{"name": "implicit_addition", "prompt": "get me something sweet", "base": "sweet:1",
+             "events": [(15.0, f"I also want the {thing}", ["add", thing])]},
+            {"name": "negative", "prompt": "get all the drinks", "base": "drinks",
+             "events": [(10.0, f"not the {thing}", ["without", thing])]}]
+
+
+def done_from_world(world: World) -> list[str]:
+    """The commands the state shows as carried out: objects put away (pick + place), the held one last."""
+    layout = world.layout
+    done, held = [], [h for h in world.held if h]
+    first_bread = True
+    for o in layout.objects:
+        dest = natural_destination(layout, o.id)
+        if o.id not in held and world.in_container(o.id, dest) and \
+                np.linalg.norm(world.position(o.id) - world.initial_positions[o.id]) > 0.03:
+            done += [pick_label(layout, o.id), place_label(layout, o.id, dest, first_bread)]
+            first_bread = first_bread and o.kind != "bread"
+    if layout.domain == "grocery":
+        x = world.base_pose()[0]
+        done = (["go to the shelf"] if x > 0.5 else []) + done
+    for h in held:
+        done.append("pick up the basket" if h == "basket" else pick_label(layout, h))
+    return done
+
+
+# --- the methods' high levels --------------------------------------------------------------------------
+class OracleHigh:
+    """The paper's expert human: always the oracle's command for the words so far."""
+
+    def __init__(self, world):
+        self.world = world
+
+    def decide(self, image, turns, intent=None):
+        from .policy import Decision
+        try:
+            cmd = acceptable_commands(self.world.layout, intent, done_from_world(self.world))[0]
+        except IntentError:
+            cmd = HOME
+        return Decision(cmd, "", 0.0, 0.0, 0.0, 0, 0)
+
+
+@functools.lru_cache(maxsize=4)
+def _high(method: str, domain: str):
+    if method == "zero_shot":
+        from .baselines import ZeroShotHighLevel
+        from .data import domain_skills
+        return ZeroShotHighLevel(domain_skills(domain), threads=1)
+    from .policy import HighLevelRunner
+    return HighLevelRunner(str(HIGH_CHECKPOINTS[method]), domain, threads=1)
+
+
+@functools.lru_cache(maxsize=3)
+def _low(domain: str):
+    from hirobot_low.policy import LowLevelRunner
+    return LowLevelRunner(str(LOW_CHECKPOINTS[domain]), threads=1)
+
+
+def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0) -> dict:
+    world = World(domain, seed)
+    layout = world.layout
+    scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
+    intent = {"base": scenario["base"], "ops": list(scenario.get("ops", []))}
+    low = _low(domain)
+    high = OracleHigh(world) if method == "oracle" else None if method == "flat" else _high(method, domain)
+    turns = [["user", scenario["prompt"]]]
+    events = list(scenario["events"])
+    command, last_high, trigger = None, -1e9, True
+    predictions, commands, lat = [], [], []
+    steps = int(max_seconds * CONTROL_HZ)
+    lo, hi = world.action_limits()
+    chunk, row = None, CHUNK_EVERY
+    for k in range(steps):
+        t = k / CONTROL_HZ
+        while events and t >= events[0][0]:
+            _, words, op = events.pop(0)
+            turns.append(["user", words])
+            intent["ops"].append(op)
+            trigger = True
+        if high is None:  # flat VLA: the user's latest words are the command
+            command = turns[-1][1] if turns[-1][0] == "user" else command
+        elif trigger or t - last_high >= HIGH_PERIOD_S:
+            d = high.decide(world.render(OVERVIEW_CAMERA[domain]), turns, intent) if method == "oracle" else \
+                high.decide(world.render(OVERVIEW_CAMERA[domain]), turns)
+            lat.append(d.command_s)
+            done = done_from_world(world)
+            try:
+                ok = acceptable_commands(layout, intent, done)
+            except IntentError:
+                ok = [HOME]
+            predictions.append({"t": round(t, 2), "command": d.command, "ok": d.command in ok,
+                                "after": turns[-1][1] if turns[-1][0] == "user" else "", "expected": ok[:3]})
+            if d.utterance:
+                turns.append(["robot", d.utterance])
+            if d.command != command:
+                turns.append(["command", d.command])
+                commands.append(d.command)
+                row = CHUNK_EVERY  # a new command is acted on at once
+            command, last_high, trigger = d.command, t, False
+        if row >= CHUNK_EVERY:
+            chunk, _ = low.chunk(world.images(), world.state(), command)
+            row = 0
+        world.step(np.clip(chunk[row], lo, hi))
+        row += 1
+    try:
+        spec, _ = apply_intent(layout, intent, [])
+        result = score_world(spec, world)
+        progress, violations = result.progress, len(result.violations)
+    except IntentError:
+        progress, violations = 0.0, 0
+    world.close()
+    return {"domain": domain, "method": method, "scenario": scenario_name, "seed": seed, "progress": progress,
+            "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
+            "predictions": predictions, "commands": commands,
+            "high_latency_ms": float(np.median(lat) * 1000) if lat else None}
+
+
+def _job(args):
+    import torch
+    torch.set_num_threads(1)
+    try:
+        return run_episode(*args)
+    except Exception as exc:  # noqa: BLE001 - a failed episode is reported, not fatal to the run
+        return {"domain": args[0], "method": args[1], "scenario": args[2], "seed": args[3], "error": f"{type(exc).__name__}: {exc}"}
+
+
+def summarize(rows: list) -> dict:
+    table = collections.defaultdict(lambda: {"tp": [], "ia": [], "violations": 0, "n": 0})
+    per_scenario = collections.defaultdict(list)
+    for r in rows:
+        if "error" in r:
+            continue
+        cell = table[(r["domain"], r["method"])]
+        cell["tp"].append(r["progress"])
+        cell["violations"] += r["violations"]
+        cell["n"] += 1
+        if r["ia"] is not None:
+            cell["ia"].append(r["ia"])
+        per_scenario[(r["domain"], r["method"], r["scenario"])].append(r["progress"])
+    return {"table": {f"{d}/{m}": {"TP": round(float(np.mean(c["tp"])), 3), "IA": round(float(np.mean(c["ia"])), 3) if c["ia"] else None,
+                                     "violations": c["violations"], "episodes": c["n"]} for (d, m), c in sorted(table.items())},
+            "per_scenario_tp": {f"{d}/{m}/{s}": round(float(np.mean(v)), 3) for (d, m, s), v in sorted(per_scenario.items())}}
+
+
+def markdown(summary: dict) -> str:
+    lines = ["| domain | method | IA | TP | violations | episodes |", "|---|---|---|---|---|---|"]
+    for key, c in summary["table"].items():
+        d, m = key.split("/")
+        ia = "n/a" if c["IA"] is None else f"{c['IA']:.2f}"
+        lines.append(f"| {d} | {m} | {ia} | {c['TP']:.2f} | {c['violations']} | {c['episodes']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--domains", default="table_bussing")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--episodes", type=int, default=20, help="held-out seeds per scenario (1000, 1001, ...)")
+    ap.add_argument("--scenarios", default="", help="only these scenario names (comma-separated)")
+    ap.add_argument("--seconds", type=float, default=45.0, help="simulated seconds per episode")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="eval/results.jsonl")
+    args = ap.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in
+            (json.loads(line) for line in out.read_text().splitlines() if line.strip())} if out.exists() else set()
+    jobs = []
+    for domain in args.domains.split(","):
+        for seed in range(1000, 1000 + args.episodes):
+            names = [s["name"] for s in scenarios(domain, World(domain, seed, render=False).layout)]
+            for name in names:
+                if args.scenarios and name not in args.scenarios.split(","):
+                    continue
+                for method in args.methods.split(","):
+                    if (domain, method, name, seed) not in done:
+                        jobs.append((domain, method, name, seed, args.seconds))
+    print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
+    t0 = time.monotonic()
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool, open(out, "a") as f:
+        for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            rate = i / (time.monotonic() - t0)
+            msg = r.get("error") or f"TP {r['progress']:.2f} IA {r['ia'] if r['ia'] is None else round(r['ia'], 2)}"
+            print(f"[{i}/{len(jobs)}] {r['domain']} {r['method']} {r['scenario']} seed {r['seed']}: {msg}  "
+                  f"eta {(len(jobs) - i) / rate / 60:.0f} min", file=sys.stderr, flush=True)
+    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
+    summary = summarize(rows)
+    (out.parent / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out.parent / "table.md").write_text(markdown(summary) + "\n")
+    print(markdown(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

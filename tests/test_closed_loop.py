@@ -1,0 +1,72 @@
+"""The evaluation harness: the state the scorer reads from the simulator, and a reduced run of every
+method whose outcomes are known in advance."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from conftest import run_hirobot
+from hirobot_high.closed_loop import done_from_world, scenarios, summarize
+from hirobot_high.intent import HOME, acceptable_commands
+from hirobot_sim.expert import run_task
+from hirobot_sim.tasks import make_task, score_world
+from hirobot_sim.world import World
+
+
+def test_state_read_from_the_simulator_follows_the_expert():
+    world = World("table_bussing", 1004, render=False)
+    spec = make_task(world.layout, "only_trash")   # the white take-out container
+    assert done_from_world(world) == []
+    assert acceptable_commands(world.layout, {"base": "only_trash"}, []) == ["pick up the white take-out container"]
+    seen_holding = []
+    run_task(world, spec, rng=np.random.default_rng(0), primitive_prob=0.0,
+             on_step=lambda a, label: seen_holding.append(done_from_world(world)[-1:]) if world.held[0] else None)
+    assert ["pick up the white take-out container"] in seen_holding  # while it held it
+    done = done_from_world(world)
+    assert done == ["pick up the white take-out container", "put the take-out container in the trash bin"]
+    assert acceptable_commands(world.layout, {"base": "only_trash"}, done) == [HOME]
+    assert score_world(spec, world).progress == 1.0
+    # everything but the trash is still to do under "clean up the table"
+    assert "pick up the white bowl" in acceptable_commands(world.layout, {"base": "bus_all"}, done)
+
+
+def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path):
+    out = tmp_path / "results.jsonl"
+    result = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",
+                         "--scenarios", "pause_continue", "--methods", "oracle,zero_shot,flat,hi_robot",
+                         "--workers", "1", "--out", str(out), timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = {r["method"]: r for r in map(json.loads, out.read_text().splitlines())}
+    assert set(rows) == {"oracle", "zero_shot", "flat", "hi_robot"} and not any("error" in r for r in rows.values())
+    # known: the oracle is right by definition; the flat VLA has no high level to score; nothing can be
+    # put away in 4 s, and the user said "wait" at 3 s, so the oracle's last command is going home
+    assert rows["oracle"]["ia"] == 1.0 and rows["flat"]["ia"] is None
+    assert rows["oracle"]["predictions"][-1]["command"] == HOME
+    assert all(r["progress"] == 0.0 for r in rows.values())
+    assert all(len(r["predictions"]) >= 4 for m, r in rows.items() if m != "flat")  # 1 Hz + the interjection
+    # resumable: a second run has nothing left to do
+    again = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",
+                        "--scenarios", "pause_continue", "--methods", "oracle", "--workers", "1", "--out", str(out))
+    assert "0 episodes to run" in again.stderr
+    table = (tmp_path / "table.md").read_text()
+    assert "| table_bussing | oracle | 1.00 | 0.00 |" in table
+
+
+def test_summary_averages_per_method_and_scenario():
+    rows = [{"domain": "d", "method": "m", "scenario": "s", "seed": i, "progress": p, "violations": v, "ia": ia}
+            for i, (p, v, ia) in enumerate([(1.0, 0, 1.0), (0.5, 1, 0.5), (0.0, 0, None)])]
+    s = summarize(rows + [{"domain": "d", "method": "m", "scenario": "s", "seed": 9, "error": "x"}])
+    assert s["table"]["d/m"] == {"TP": 0.5, "IA": 0.75, "violations": 1, "episodes": 3}
+    assert s["per_scenario_tp"]["d/m/s"] == 0.5
+
+
+def test_scenarios_name_objects_of_the_layout():
+    for domain in ("table_bussing", "sandwich", "grocery"):
+        world = World(domain, 1001, render=False)
+        names = {o.kind for o in world.layout.objects} | {f"{o.color} {o.kind}" for o in world.layout.objects}
+        for sc in scenarios(domain, world.layout):
+            for _, words, op in sc["events"]:
+                if op[0] in ("without", "add"):
+                    assert op[1] in names and op[1] in words, (domain, sc)

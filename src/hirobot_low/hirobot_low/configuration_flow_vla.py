@@ -28,7 +28,12 @@ class FlowVLAConfig:
       keypoints: ... plus this many spatial-softmax keypoint tokens (expected x, y of a feature map:
         precise positions that average pooling loses). The conv features are FiLM-modulated by the
         command, so keypoints can follow the object it names.
-      augment_shift: training-time random image shift in pixels (0: none).
+      augment_shift: training-time random image shift in pixels (0: none; shifts blur where things are
+        for fixed cameras, so it is off by default).
+      target_loss_weight: weight of an auxiliary loss during training: the command tokens, after the
+        prefix transformer, regress where the commanded object (or destination) is, in the robot's
+        frame, known from the simulator. It teaches the prefix to find the object the words name;
+        inference never needs it.
       text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
     Inference
       num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
@@ -54,7 +59,8 @@ class FlowVLAConfig:
     expert_layers: int = 3
     image_grid: int = 4
     keypoints: int = 16
-    augment_shift: int = 4
+    augment_shift: int = 0
+    target_loss_weight: float = 1.0
     text_dim: int = 384
     text_tokens: int = 2
     dropout: float = 0.0

@@ -31,13 +31,30 @@ def image_tensor(images: dict, cameras, size: int) -> torch.Tensor:
     return torch.from_numpy(frames).float().div_(255.0)[None]
 
 
+def skill_targets(ep) -> dict:
+    """{skill label: world xyz it is about}: the object a pick names (where it lies at the start), the
+    destination of a place. Only for the auxiliary loss; primitives and "home" have none."""
+    from hirobot_sim.expert import plan
+    from hirobot_sim.scene import sample_layout
+
+    layout = sample_layout(ep.domain, ep.seed)
+    seen: dict = {}
+    for step in plan(layout, ep.task):
+        if step[1] == "pick" and step[2] != "basket":
+            seen.setdefault(step[0], []).append(layout.object(step[2]).pos)
+        elif step[1] == "place" and step[2] != "basket":
+            seen.setdefault(step[0], []).append(layout.container(step[3]).pos)
+    # a label naming two places (two slices of bread) says nothing about where
+    return {label: np.asarray(p[0], np.float32) for label, p in seen.items() if len(set(p)) == 1}
+
+
 class ChunkSamples(torch.utils.data.Dataset):
     """Every control step of every episode as one sample; ``text_table`` maps labels to embeddings."""
 
     def __init__(self, episodes: list, cfg: FlowVLAConfig, text_table: dict):
         self.cfg = cfg
         self.text_table = text_table
-        self.images, self.states, self.actions, self.labels, self.index = [], [], [], [], []
+        self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
         for e, ep in enumerate(episodes):
             missing = [c for c in cfg.cameras if c not in ep.images]
             if missing:
@@ -46,6 +63,7 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.states.append(ep.state[:, : cfg.state_dim].astype(np.float32))
             self.actions.append(ep.action.astype(np.float32))
             self.labels.append(ep.labels)
+            self.targets.append(skill_targets(ep))
             self.index += [(e, k) for k in range(ep.num_steps)]
 
     def __len__(self) -> int:
@@ -73,7 +91,15 @@ class ChunkSamples(torch.utils.data.Dataset):
         chunk = np.concatenate([acts[k:end], np.repeat(acts[end - 1:end], self.cfg.horizon - (end - k), axis=0)])
         valid = np.arange(self.cfg.horizon) < end - k
         frame = min(k // IMAGE_EVERY, len(self.images[e]) - 1)
-        return {"images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
+        xyz = self.targets[e].get(self.labels[e][k])
+        state = self.states[e][k]
+        if xyz is not None and len(state) >= 17:  # mobile base: the point in the base's frame
+            bx, by, yaw = state[14:17]
+            dx, dy = xyz[0] - bx, xyz[1] - by
+            xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
+        return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),
+                "target_valid": torch.tensor(xyz is not None),
+                "images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
                 "text": self.text_table[self.labels[e][k]],
                 "state": torch.from_numpy(self.states[e][k]),
                 "actions": torch.from_numpy(chunk),

@@ -154,6 +154,7 @@ class FlowVLA(nn.Module):
         self.action_pos = nn.Parameter(torch.randn(1, cfg.horizon, d) * 0.02)
         self.expert = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.expert_layers))
         self.action_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.max_action_dim))
+        self.target_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))  # training-only auxiliary
         # normalization statistics travel with the weights
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
@@ -198,8 +199,9 @@ class FlowVLA(nn.Module):
         return a[..., : self.cfg.action_dim] * self.action_std + self.action_mean
 
     # -- prefix --------------------------------------------------------------------------------
-    def encode_prefix(self, batch: dict) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Run the prefix once; returns each expert layer's keys/values over it (the KV cache)."""
+    def encode_prefix(self, batch: dict, with_tokens: bool = False):
+        """Run the prefix once; returns each expert layer's keys/values over it (the KV cache), and
+        with ``with_tokens`` also the prefix outputs (B, P, D)."""
         b = batch["state"].shape[0]
         txt = self.text_proj(batch["text"]).view(b, self.cfg.text_tokens, -1)
         images = batch["images"]
@@ -215,7 +217,8 @@ class FlowVLA(nn.Module):
         for block in self.prefix:
             x = block(x)
         x = self.prefix_norm(x)
-        return [blk.attn.keys_values(blk.norm1(x)) for blk in self.expert]
+        cache = [blk.attn.keys_values(blk.norm1(x)) for blk in self.expert]
+        return (cache, x) if with_tokens else cache
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: list) -> torch.Tensor:
         """x_t (B, H, A_max) noisy normalized actions, t (B,) -> predicted velocity (B, H, A_max)."""
@@ -235,11 +238,20 @@ class FlowVLA(nn.Module):
         t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(a.device) * 0.999 + 0.001
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
         target = noise - a
-        pred = self.velocity(x_t, t, self.encode_prefix(batch))
+        cache, tokens = self.encode_prefix(batch, with_tokens=True)
+        pred = self.velocity(x_t, t, cache)
         valid = batch.get("action_valid", torch.ones(a.shape[:2], dtype=torch.bool, device=a.device))
         weight = valid[..., None].float() * self.action_mask.float()  # (B, H, A_max)
         loss = ((pred - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
-        return loss, {"loss": float(loss.detach())}
+        info = {"loss": float(loss.detach())}
+        if "target_xyz" in batch and self.cfg.target_loss_weight:
+            n_img = tokens.shape[1] - self.cfg.text_tokens - 1
+            where = self.target_head(tokens[:, n_img:n_img + self.cfg.text_tokens].mean(1))  # (B, 3), in 0.1 m
+            ok = batch["target_valid"].float()
+            aux = (((where - batch["target_xyz"] * 10.0) ** 2).sum(-1) * ok).sum() / ok.sum().clamp_min(1.0)
+            info["target_loss"] = float(aux.detach())
+            loss = loss + self.cfg.target_loss_weight * aux
+        return loss, info
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:

@@ -108,3 +108,11 @@ def test_answer_starts_with_cls_and_uses_the_sub_vocabulary():
     index = {t: i for i, t in enumerate(cfg.vocab)}
     tokens = answer_tokens(SKILLS[0], UTTERANCES[1], cfg, index)
     assert tokens[0] == index[CLS] and tokens.max() < len(cfg.vocab)
+
+
+def test_decoded_wordpieces_read_as_sentences():
+    from hirobot_high.pgen import CLARIFY
+    from hirobot_high.policy import tidy
+
+    assert tidy("sorry, i didn ' t understand that. could you say it again ?") == CLARIFY
+    assert tidy("ok, i ' ll get the kitkat too .") == "Ok, I'll get the KitKat too."

@@ -18,6 +18,8 @@ class HiVLMConfig:
       user_tokens: each user turn enters as up to this many contextual MiniLM token features
         (the words matter: "not the bowl"); robot utterances and commands enter as one pooled
         sentence-embedding token each.
+      recent_commands: the latest issued commands also enter word by word (which object is in the
+        gripper, where it goes), older ones as one token.
       max_turns: the most recent turns kept (the first user prompt is always kept).
       text_dim: MiniLM's width (384).
     Output
@@ -33,6 +35,7 @@ class HiVLMConfig:
     image_size: int = 160
     image_grid: int = 5
     user_tokens: int = 20
+    recent_commands: int = 2
     max_turns: int = 14
     text_dim: int = 384
     vocab: tuple = ()

@@ -158,9 +158,11 @@ def encode_turns(turns: list, cfg: HiVLMConfig) -> dict:
     if len(turns) > cfg.max_turns:  # the first prompt stays: it says what the task is
         turns = turns[:1] + turns[-(cfg.max_turns - 1):]
     feats, role, age, pos = [], [], [], []
+    recent = {i for i in [j for j, t in enumerate(turns) if t[0] == "command"][-cfg.recent_commands:]} if cfg.recent_commands else set()
     for i, (who, text) in enumerate(turns):
         ago = len(turns) - 1 - i
-        x = user_features(text, cfg.user_tokens) if who == "user" else sentence_features(text)[None]
+        words = who == "user" or i in recent  # the words matter: which object, which container
+        x = user_features(text, cfg.user_tokens) if words else sentence_features(text)[None]
         feats.append(x)
         role += [ROLES[who]] * len(x)
         age += [ago] * len(x)

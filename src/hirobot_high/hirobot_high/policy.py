@@ -34,6 +34,19 @@ class Decision:
     utterance_tokens: int
 
 
+def tidy(text: str) -> str:
+    """WordPiece decoding of an uncased vocabulary -> a sentence ("ok, i ' ll go ." -> "Ok, I'll go.")."""
+    import re
+
+    text = re.sub(r"\s*'\s*", "'", text.strip())
+    text = re.sub(r"\s+([.,?!])", r"\1", text)
+    text = re.sub(r"\bi\b", "I", text)
+    text = re.sub(r"([.?!]\s+)([a-z])", lambda m: m.group(1) + m.group(2).upper(), text)
+    for name in ("kitkat", "twix", "skittles"):
+        text = re.sub(rf"\b{name}\b", {"kitkat": "KitKat", "twix": "Twix", "skittles": "Skittles"}[name], text)
+    return text[:1].upper() + text[1:]
+
+
 class SkillTrie:
     """Token sequences of the skill labels (each ending in [SEP]) in sub-vocabulary indices."""
 
@@ -103,7 +116,6 @@ class HighLevelRunner:
                 break
             utt.append(choice)
             token = torch.tensor([choice])
-        utterance = self.tokenizer.decode([self.cfg.vocab[i] for i in utt]).strip()
-        utterance = utterance[:1].upper() + utterance[1:]
+        utterance = tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in utt]))
         return Decision(self.trie.labels[tuple(cmd)], utterance, t_prefill, t_cmd, time.perf_counter() - t0,
                         len(cmd) + 1, len(utt) + 1)

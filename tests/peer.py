@@ -121,8 +121,9 @@ def publish_raw(args) -> int:
         node = rclpy.create_node("test_raw_publisher")
         pub = node.create_publisher(String, args.topic, 10)
         deadline = time.monotonic() + args.wait
-        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+        while time.monotonic() < deadline and pub.get_subscription_count() < args.subscribers:
             rclpy.spin_once(node, timeout_sec=0.01)
+        time.sleep(0.3)
         for item in args.payloads:
             if item.startswith("repeat:"):  # repeat:<count>:<char>
                 _, count, char = item.split(":", 2)
@@ -271,6 +272,7 @@ def main(argv=None) -> int:
     p.add_argument("--topic", required=True)
     p.add_argument("--wait", type=float, default=10.0)
     p.add_argument("payloads", nargs="+", help="hex of the string bytes | repeat:N:c | rawhex:<whole CDR>")
+    p.add_argument("--subscribers", type=int, default=1)
     p.set_defaults(func=publish_raw)
     p = sub.add_parser("command")
     p.add_argument("--skill", required=True)

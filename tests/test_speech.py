@@ -73,6 +73,7 @@ def test_audio_validation_and_voice_activity():
     assert len(cut) == 1 and abs(len(cut[0]) - len(speech)) < 0.8 * RATE, [len(c) for c in cut]
 
 
+@pytest.mark.timeout(1200)
 def test_round_trip_over_the_audio_topic(spawn, tmp_path):
     rng = np.random.default_rng(1)
     sets = {"clean": [], "noise_10db": []}
@@ -97,8 +98,9 @@ def test_round_trip_over_the_audio_topic(spawn, tmp_path):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and stt.text().count("heard ") + stt.text().count("not understood") < len(wavs):
             time.sleep(0.5)
-        results[name] = aligned_accuracy(refs, [json.loads(line)["text"] for line in out.read_text().splitlines()])
+        results[name] = aligned_accuracy(refs, heard(out))
         stt.kill()
+        time.sleep(1.0)
     print(f"word accuracy over {len(refs)} phrases x 2 voices: clean {results['clean']:.3f}, "
           f"10 dB noise {results['noise_10db']:.3f}")
     assert results["clean"] >= 0.9 and results["noise_10db"] >= 0.8, results

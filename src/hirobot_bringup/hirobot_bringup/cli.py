@@ -327,12 +327,6 @@ def cmd_demo(args) -> int:
     return run(args)
 
 
-def cmd_eval(args) -> int:
-    from hirobot_high.closed_loop import main as eval_main
-
-    return eval_main(args.eval_args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     from hirobot_common import topics as t
 
@@ -399,9 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo_output", help="folder for demo.mp4, the bag, speech WAVs, summary.json")
     p.add_argument("--launch-arg", action="append", default=[], help="passed on to `hirobot launch`")
     p.set_defaults(func=cmd_demo)
-    p = sub.add_parser("eval", help="the paper's evaluation (IA, TP per method) in simulation", add_help=False)
-    p.add_argument("eval_args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=cmd_eval)
+    sub.add_parser("eval", help="the paper's evaluation (IA, TP per method) in simulation (see hirobot eval --help)")
 
     p = sub.add_parser("listen", help="transcribe speech from a WAV file (what the robot would hear)")
     p.add_argument("--wav", required=True, help="16-bit PCM WAV, any rate (resampled to 16 kHz mono)")
@@ -438,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["eval"]:  # its options are the harness's own (argparse REMAINDER drops leading --opts)
+        from hirobot_high.closed_loop import main as eval_main
+        return eval_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

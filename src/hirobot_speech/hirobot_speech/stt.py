@@ -3,11 +3,10 @@
 The default, PocketSphinxEngine, runs CMU PocketSphinx with the en-us acoustic model its package
 ships (offline) over the phrases the robot expects: the interaction phrasings of p_gen filled in
 with the current scene's object names (that is the bias toward the scene's vocabulary). It decodes
-twice: with a whole-phrase grammar (the answer: always one expected phrase) and with a bigram
-language model of the same phrases, which can also say something else. How well the two agree is the
-confidence (zero when no complete phrase fits at all): for speech the robot was not addressed with
-(off-topic talk, noise) no phrase fits or the free decode wanders off the forced one, and the node
-publishes nothing.
+twice: with a whole-phrase grammar (the answer: one expected phrase, or a path that ends inside one
+when nothing fits) and with a bigram language model of the same phrases, which can also say something
+else. Confidence: 0 when no complete phrase fits (off-topic talk and noise end there: the node
+publishes nothing), else 0.5 plus half the two decodes' word agreement.
 """
 
 from __future__ import annotations
@@ -130,7 +129,7 @@ class PocketSphinxEngine:
             return forced, 0.0
         free = self._decode(self.free, audio)
         agreement = difflib.SequenceMatcher(a=forced.split(), b=free.split()).ratio()
-        return self.spoken[forced], agreement
+        return self.spoken[forced], 0.5 + 0.5 * agreement
 
 
 ENGINES = {"pocketsphinx": PocketSphinxEngine}

@@ -30,6 +30,7 @@ SCRIPTS = {  # (seconds after start, topic kind, words)
                  (60.0, "interjection", "that's enough")],
     "grocery": [(1.0, "prompt", "get me something sweet"), (20.0, "interjection", "I also want a KitKat")],
 }
+TASKS = {"table_bussing": "only_trash", "sandwich": "no:pickles", "grocery": "sweet:1"}  # what the script asks for: scored
 CAMERAS = {"table_bussing": ("shoulder", "wrist"), "sandwich": ("base", "left_wrist"), "grocery": ("base", "left_wrist")}
 
 
@@ -120,6 +121,7 @@ def launch_graph(domain: str, seed: int, out: pathlib.Path, extra: list[str]) ->
     cmd = [sys.executable, "-m", "hirobot_bringup.cli", "launch",
            "--enable", "low_level", "--enable", "high_level", "--enable", "text_to_speech", "--enable", "bag_recorder",
            "--set", f"robot_bridge.domain={domain}", "--set", f"robot_bridge.seed={seed}",
+           "--set", f"robot_bridge.task={TASKS[domain]}",
            "--set", f"low_level.checkpoint={root / 'checkpoints' / f'low_{domain}'}",
            "--set", f"high_level.domain={domain}", "--set", f"bag_recorder.output={out / 'bag'}",
            "--set", f"text_to_speech.wav_dir={out / 'speech'}", *extra]

@@ -6,7 +6,8 @@ the system as the ROS graph does, in simulated time: the high level every 1 s an
 words, the low level a chunk every 0.2 s, the robot at 50 Hz. Scored:
   IA  every high-level prediction: is its command consistent with the words so far and the state?
       (intent.acceptable_commands, on the state read from the simulator)
-  TP  the scorer's task progress on the task the words finally asked for (and its violations)
+  TP  the scorer's task progress on the task the words asked for (before any "that's all": stopping
+      early does not complete a task), and its violations
 Methods (the paper's): hi_robot (the VLM + low level), oracle (the task oracle as high level: the
 paper's expert human), zero_shot (language-model high level), flat (the low level given the user's
 words directly), hi_robot_no_synth (the VLM trained without p_gen). Results append to a JSONL file
@@ -177,7 +178,9 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
         world.step(np.clip(chunk[row], lo, hi))
         row += 1
     try:
-        spec, _ = apply_intent(layout, intent, [])
+        # TP counts the task the words set; "that's all" ends it early but does not make it complete
+        scored = {"base": intent["base"], "ops": [op for op in intent["ops"] if op[0] != "finish"]}
+        spec, _ = apply_intent(layout, scored, [])
         result = score_world(spec, world)
         progress, violations = result.progress, len(result.violations)
     except IntentError:

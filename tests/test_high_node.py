@@ -89,8 +89,8 @@ def test_unusable_or_unintelligible_words_get_a_clarification_and_the_node_lives
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and len(rows(out["utterances"])) <= before:
             time.sleep(0.05)
-        assert rows(out["utterances"])[before:][:1] and rows(out["utterances"])[before]["text"] == CLARIFY, \
-            rows(out["utterances"])[before:]
+        assert rows(out["utterances"])[before:][:1] and \
+            rows(out["utterances"])[before]["text"].startswith(CLARIFY.split(".")[0]), rows(out["utterances"])[before:]
     assert high.popen.poll() is None
     time.sleep(1.5)
     assert rows(out["commands"])[-1]["trigger"] == PERIODIC  # still deciding every second

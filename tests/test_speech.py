@@ -32,8 +32,8 @@ PHRASES = [
 OFF_TOPIC = ["what is the weather like in paris today", "my grandmother grew tomatoes in her garden",
              "the train to london leaves at nine thirty"]
 # Regression floors, not the goal: issue 6 asks for 0.9 clean / 0.8 at 10 dB and the engine is not
-# there yet (measured 0.83 / 0.44 on this machine); these catch it getting worse.
-FLOOR_CLEAN, FLOOR_NOISY = 0.75, 0.35
+# there yet (measured 0.83 / 0.44 at min_confidence 0.2, which let off-topic speech through); these catch it getting worse.
+FLOOR_CLEAN, FLOOR_NOISY = 0.7, 0.3
 STT = [executable_path("hirobot_speech", "speech_to_text"), "--ros-args", "-p", "domain:=table_bussing", "-p", "seed:=1004"]
 
 

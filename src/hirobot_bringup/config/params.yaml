@@ -34,7 +34,7 @@ text_to_speech:
 speech_to_text:
   ros__parameters:
     engine: pocketsphinx
-    min_confidence: 0.2       # below it: nothing is published (logged as not understood)
+    min_confidence: 0.6       # below it: nothing is published (logged as not understood)
     output_topic: /hirobot/interjection
     domain: ""                # scene to expect before the first episode status
     seed: 0

@@ -151,3 +151,16 @@ def test_text_to_speech_publishes_audio_writes_wavs_and_newer_preempts(spawn, tm
     sent_s = sum(json.loads(line)["n"] for line in out.read_text().splitlines()) / 2 / RATE  # ~bytes of int16
     # the first sentence was cut short by the second: less audio went out than both would take
     assert sent_s < long_s + len(read_wav(wavs[1])) / RATE - 0.5, (sent_s, long_s)
+
+
+def test_cli_speaks_to_a_wav_and_listens_to_it(tmp_path):
+    from conftest import run_hirobot
+
+    wav = tmp_path / "said.wav"
+    spoken = run_hirobot("speak", "--wav", str(wav), "leave", "the", "rest")
+    assert spoken.returncode == 0 and wav.is_file(), spoken.stderr
+    heard = run_hirobot("listen", "--wav", str(wav), "--domain", "table_bussing", "--seed", "1004", timeout=120)
+    assert heard.returncode == 0 and heard.stdout.strip() == "leave the rest", heard.stdout + heard.stderr
+    (tmp_path / "bad.wav").write_bytes(b"RIFF nonsense")
+    bad = run_hirobot("listen", "--wav", str(tmp_path / "bad.wav"))
+    assert bad.returncode == 2 and "not a readable WAV" in bad.stderr, bad.stderr

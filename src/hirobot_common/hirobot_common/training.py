@@ -56,7 +56,8 @@ def plot_losses(rows: list, path: pathlib.Path, title: str = "loss") -> None:
 def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: int = 0, log_every: int = 50,
           save_every: int = 1000, collate_fn=None, title: str = "loss", world: int = 1, rank: int = 0,
           device=None) -> int:
-    """Run (or resume) training; ``model(batch) -> (loss, info)``; returns the final step."""
+    """Run (or resume) training; ``model(batch) -> (loss, info)``; returns the final step. Under
+    torchrun the process group (from ``distributed_setup``) is torn down at the end."""
     import torch
 
     device = device or torch.device("cpu")
@@ -123,4 +124,7 @@ def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: 
                       f"{rate:.1f} steps/s  eta {eta / 60:.0f} min", file=sys.stderr, flush=True)
         if step % save_every == 0 or step == steps:
             save()
+    if world > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
     return step

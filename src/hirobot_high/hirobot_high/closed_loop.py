@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 from hirobot_sim.expert import pick_label, place_label
-from hirobot_sim.scene import DOMAINS
+from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -245,7 +245,7 @@ def main(argv=None) -> int:
     jobs = []
     for domain in args.domains.split(","):
         for seed in range(1000, 1000 + args.episodes):
-            names = [s["name"] for s in scenarios(domain, World(domain, seed, render=False).layout)]
+            names = [s["name"] for s in scenarios(domain, sample_layout(domain, seed))]
             for name in names:
                 if args.scenarios and name not in args.scenarios.split(","):
                     continue

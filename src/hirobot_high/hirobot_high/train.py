@@ -16,7 +16,6 @@ import json
 import sys
 
 import torch
-import torch.distributed as dist
 
 from hirobot_common.checkpoint import save_checkpoint
 from hirobot_common.training import distributed_setup, train
@@ -77,8 +76,6 @@ def main(argv=None) -> int:
     train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           log_every=args.log_every, save_every=args.save_every, collate_fn=collate, title="next-token loss",
           world=world, rank=rank, device=device)
-    if world > 1:
-        dist.destroy_process_group()
     return 0
 
 

@@ -17,7 +17,6 @@ import pathlib
 import sys
 
 import torch
-import torch.distributed as dist
 
 from hirobot_common.training import distributed_setup, train
 
@@ -86,8 +85,6 @@ def main(argv=None) -> int:
     train(model, data, cfg, out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           log_every=args.log_every, save_every=args.save_every, title="flow-matching loss",
           world=world, rank=rank, device=device)
-    if world > 1:
-        dist.destroy_process_group()
     return 0
 
 

@@ -84,6 +84,34 @@ def test_flow_matching_loss_decreases_on_a_tiny_overfit_set():
     assert last < 0.5 * first, (first, last)
 
 
+def test_keypoint_loss_teaches_the_map_to_find_the_named_spot():
+    """Two commands, two target pixels on the same image: after training on the keypoint loss alone,
+    the supervised map's expected position follows the command (what FiLM + the loss are for)."""
+    from hirobot_low.modeling_flow_vla import heatmap_cross_entropy
+
+    torch.manual_seed(0)
+    cfg = FlowVLAConfig(keypoint_camera="shoulder", keypoints=2, **{**SMALL, "image_size": 64})
+    model = FlowVLA(cfg)
+    b = batch(cfg, b=2)
+    b["images"] = b["images"][:1].expand(2, -1, -1, -1, -1).clone()
+    pixel = torch.tensor([[-0.5, 0.5], [0.6, -0.4]])
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(150):
+        _, _, logits = model.encode_prefix(b, with_tokens=True)
+        loss = heatmap_cross_entropy(logits[:, 0, 0], pixel).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    attn = logits[:, 0, 0].detach().flatten(1).softmax(-1).view(2, 8, 8)
+    cells = (torch.arange(8.0) + 0.5) / 8 * 2 - 1                  # cell centers in image units
+    found = torch.stack([(attn.sum(1) * cells).sum(-1), (attn.sum(2) * cells).sum(-1)], dim=-1)
+    assert (found - pixel).abs().max() < 0.15, found
+    # the loss is lowest at the target and the full forward pass reports it
+    assert heatmap_cross_entropy(logits[:1, 0, 0].detach(), pixel[:1]) < heatmap_cross_entropy(logits[:1, 0, 0].detach(), pixel[1:])
+    _, info = model(dict(b, target_pixel=pixel, target_pixel_valid=torch.tensor([True, False])))
+    assert "keypoint_loss" in info
+
+
 def test_normalization_round_trips_and_travels_with_the_weights(tmp_path):
     cfg = FlowVLAConfig(**SMALL)
     model = FlowVLA(cfg)

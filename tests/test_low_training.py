@@ -75,7 +75,8 @@ def test_ddp_two_processes_train_and_resume(demos, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming from step 2" in again.stderr and "step 4/4" in again.stderr
     log = (out / "train_log.csv").read_text().splitlines()
-    assert log[0] == "step,loss,lr,seconds" and len(log) == 5 and (out / "loss.png").is_file()
+    # the auxiliary losses are logged beside the total
+    assert log[0] == "step,loss,lr,seconds,keypoint_loss,target_loss" and len(log) == 5 and (out / "loss.png").is_file()
 
 
 def test_checkpoint_reloads_bit_exactly_and_broken_ones_fail_clearly(tmp_path):

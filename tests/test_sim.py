@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hirobot_sim.execution import ChunkExecutor, ChunkRejected, validate_chunk
-from hirobot_sim.scene import DOMAINS, sample_layout
+from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, project_to_camera, sample_layout
 from hirobot_sim.tasks import TaskSpec, make_task, score, score_world, tasks_for
 from hirobot_sim.world import ACTION_DIM, World
 
@@ -15,7 +15,7 @@ from hirobot_sim.world import ACTION_DIM, World
 def test_scene_loads_and_renders_every_camera(domain):
     world = World(domain, seed=0)
     try:
-        assert len(world.layout.cameras) == (2 if domain == "table_bussing" else 3)
+        assert len(world.layout.cameras) == 3
         for cam, img in world.images().items():
             assert img.shape == (224, 224, 3) and img.dtype == np.uint8
             assert img.std() > 10, f"{cam} image is flat"
@@ -33,6 +33,32 @@ def test_seeds_reproduce_layouts(domain):
     assert [(o.kind, o.color, o.pos) for o in a.objects] != [(o.kind, o.color, o.pos) for o in c.objects]
     w1, w2 = World(domain, 7, render=False), World(domain, 7, render=False)
     assert np.array_equal(w1.data.qpos, w2.data.qpos)
+
+
+@pytest.mark.parametrize("domain", ["table_bussing", "sandwich"])
+def test_fixed_camera_projection_lands_on_the_rendered_object(domain):
+    """project_to_camera is what the low level's keypoint loss is trained on: it must hit the object
+    that MuJoCo draws at that pixel (segmentation rendering, so color does not matter)."""
+    import mujoco
+
+    world = World(domain, seed=4)
+    try:
+        renderer = mujoco.Renderer(world.model, 224, 224)
+        renderer.enable_segmentation_rendering()
+        for cam in FIXED_CAMERAS[domain]:
+            renderer.update_scene(world.data, cam.name)
+            seg = renderer.render()[..., 0]                       # geom id per pixel
+            hits = 0
+            for o in world.layout.objects:
+                x, y = project_to_camera(cam, world.position(o.id))
+                col, row = int((x + 1) / 2 * 224), int((y + 1) / 2 * 224)
+                body = world.model.geom_bodyid[seg[row, col]] if seg[row, col] >= 0 else -1
+                hits += body == world.body[o.id]
+            # the shoulder camera looks past the arm, which may hide an object or two
+            assert hits >= len(world.layout.objects) - (2 if cam.name == "shoulder" else 0), cam.name
+        renderer.close()
+    finally:
+        world.close()
 
 
 def test_unknown_domain_and_task_are_clear_errors():
@@ -101,7 +127,7 @@ def test_episode_round_trip_and_cache(tmp_path):
     assert summary["success"]
     ep = load_episode(tmp_path / "table_bussing_00003")
     assert ep.action.shape == (summary["steps"], 7) and ep.state.shape == (summary["steps"], 7)
-    assert set(ep.images) == {"shoulder", "wrist"} and ep.images["wrist"].shape[1:] == (224, 224, 3)
+    assert set(ep.images) == {"shoulder", "wrist", "front"} and ep.images["wrist"].shape[1:] == (224, 224, 3)
     assert len(ep.image_steps) == -(-summary["steps"] // 5)
     # segments tile the episode and carry the labels each step was recorded with
     assert ep.segments[0]["start"] == 0 and ep.segments[-1]["end"] == ep.num_steps

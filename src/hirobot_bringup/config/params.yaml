@@ -51,7 +51,7 @@ bag_recorder:
     output: ""                # "" = bags/hirobot_<date>-<time>
     topics: ["/hirobot/prompt", "/hirobot/interjection", "/hirobot/command", "/hirobot/utterance",
              "/hirobot/action_chunk", "/hirobot/joint_states", "/hirobot/episode_status",
-             "/hirobot/camera/shoulder/image_raw", "/hirobot/camera/wrist/image_raw",
+             "/hirobot/camera/shoulder/image_raw", "/hirobot/camera/wrist/image_raw", "/hirobot/camera/front/image_raw",
              "/hirobot/camera/base/image_raw", "/hirobot/camera/left_wrist/image_raw",
              "/hirobot/camera/right_wrist/image_raw"]
     compression: none         # none | zstd | lz4 (MCAP chunk compression)

@@ -31,7 +31,7 @@ SCRIPTS = {  # (seconds after start, topic kind, words)
     "grocery": [(1.0, "prompt", "get me something sweet"), (20.0, "interjection", "I also want a KitKat")],
 }
 TASKS = {"table_bussing": "only_trash", "sandwich": "no:pickles", "grocery": "sweet:1"}  # what the script asks for: scored
-CAMERAS = {"table_bussing": ("shoulder", "wrist"), "sandwich": ("base", "left_wrist"), "grocery": ("base", "left_wrist")}
+CAMERAS = {"table_bussing": ("front", "wrist"), "sandwich": ("base", "left_wrist"), "grocery": ("base", "left_wrist")}
 
 
 class Director:

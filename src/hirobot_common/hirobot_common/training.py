@@ -94,15 +94,16 @@ def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: 
         os.replace(state_file.with_suffix(".tmp"), state_file)
         save_fn(ema, step)
         with open(out / "train_log.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["step", "loss", "lr", "seconds"])
+            extra = sorted({k for r in rows for k in r} - {"step", "loss", "lr", "seconds"})
+            writer = csv.DictWriter(f, fieldnames=["step", "loss", "lr", "seconds", *extra])
             writer.writeheader()
             writer.writerows(rows)
         plot_losses(rows, out / "loss.png", title)
 
-    t0, window, start = time.monotonic(), [], step
+    t0, window, parts, start = time.monotonic(), [], {}, step
     while step < steps:
         batch = {k: v.to(device) if hasattr(v, "to") else v for k, v in next(loader).items()}
-        loss, _ = net(batch)
+        loss, info = net(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -113,14 +114,18 @@ def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: 
                 e.lerp_(p, 1.0 - cfg.ema_decay)
         step += 1
         window.append(loss.item())
+        for k, v in info.items():  # the loss's parts (auxiliary losses), logged beside it
+            if k != "loss":
+                parts.setdefault(k, []).append(v)
         if step % log_every == 0 or step == steps:
             rows.append({"step": step, "loss": float(np.mean(window)), "lr": sched.get_last_lr()[0],
-                         "seconds": round(time.monotonic() - t0, 1)})
-            window = []
+                         "seconds": round(time.monotonic() - t0, 1), **{k: float(np.mean(v)) for k, v in parts.items()}})
+            window, parts = [], {}
             if rank == 0:
                 rate = (step - start) / max(time.monotonic() - t0, 1e-9)
                 eta = (steps - step) / max(rate, 1e-9)
-                print(f"step {step}/{steps}  loss {rows[-1]['loss']:.4f}  lr {rows[-1]['lr']:.2e}  "
+                shown = "".join(f"  {k} {v:.4f}" for k, v in rows[-1].items() if k not in ("step", "loss", "lr", "seconds"))
+                print(f"step {step}/{steps}  loss {rows[-1]['loss']:.4f}{shown}  lr {rows[-1]['lr']:.2e}  "
                       f"{rate:.1f} steps/s  eta {eta / 60:.0f} min", file=sys.stderr, flush=True)
         if step % save_every == 0 or step == steps:
             save()

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
-# the camera that shows the whole scene in each domain: the high level looks at it
-OVERVIEW_CAMERA = {"table_bussing": "shoulder", "sandwich": "base", "grocery": "base"}
+# the camera that shows the whole scene in each domain: the high level looks at it (table bussing's
+# front camera, not its shoulder one, which looks past the arm and loses objects behind it)
+OVERVIEW_CAMERA = {"table_bussing": "front", "sandwich": "base", "grocery": "base"}
 
 
 @dataclass
@@ -15,6 +16,8 @@ class HiVLMConfig:
     Inputs
       image_size: the overview camera is resized to this (the objects must stay visible: 160 px).
       image_grid: the image becomes image_grid x image_grid tokens.
+      augment_shift: training-time random image shift in pixels (DrQ): a few hundred layouts are easy
+        to memorize pixel by pixel; the high level needs what is there, not exactly where.
       user_tokens: each user turn enters as up to this many contextual MiniLM token features
         (the words matter: "not the bowl"); robot utterances and commands enter as one pooled
         sentence-embedding token each.
@@ -34,6 +37,7 @@ class HiVLMConfig:
 
     image_size: int = 160
     image_grid: int = 5
+    augment_shift: int = 8
     user_tokens: int = 20
     recent_commands: int = 2
     max_turns: int = 14

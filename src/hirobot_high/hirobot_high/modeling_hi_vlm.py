@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hirobot_low.modeling_flow_vla import random_shift
+
 from .configuration_hi_vlm import HiVLMConfig
 
 CLS, SEP, PAD = 101, 102, 0
@@ -103,7 +105,10 @@ class HiVLM(nn.Module):
     # -- pieces --------------------------------------------------------------------------------
     def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """-> tokens (B, P, D), mask (B, P) bool."""
-        img = self.image_encoder(batch["images"]) + self.segment[0]
+        images = batch["images"]
+        if self.training and self.cfg.augment_shift:  # the layouts are few: keep it from memorizing pixels
+            images = random_shift(images[:, None], self.cfg.augment_shift)[:, 0]
+        img = self.image_encoder(images) + self.segment[0]
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
                + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])

@@ -34,6 +34,11 @@ class FlowVLAConfig:
         prefix transformer, regress where the commanded object (or destination) is, in the robot's
         frame, known from the simulator. It teaches the prefix to find the object the words name;
         inference never needs it.
+      keypoint_camera: a camera fixed in the robot frame (see ``hirobot_sim.scene.FIXED_CAMERAS``) whose
+        first keypoint map is trained, with a cross-entropy against a Gaussian at the pixel where the
+        commanded object (or destination) is, to find that object ("" for none). This is the direct
+        signal that teaches the FiLM-conditioned encoder which object the words name; keypoint_loss_weight
+        weighs it. Training only, like the target loss.
       text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
     Inference
       num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
@@ -60,7 +65,9 @@ class FlowVLAConfig:
     image_grid: int = 4
     keypoints: int = 16
     augment_shift: int = 0
-    target_loss_weight: float = 1.0
+    target_loss_weight: float = 0.2
+    keypoint_camera: str = ""
+    keypoint_loss_weight: float = 1.0
     text_dim: int = 384
     text_tokens: int = 2
     dropout: float = 0.0
@@ -81,6 +88,8 @@ class FlowVLAConfig:
         self.relative_action_dims = tuple(int(i) for i in self.relative_action_dims)
         if any(not 0 <= i < min(self.action_dim, self.state_dim) for i in self.relative_action_dims):
             raise ValueError(f"relative_action_dims {self.relative_action_dims} must index both action and state")
+        if self.keypoint_camera and (self.keypoint_camera not in self.cameras or not self.keypoints):
+            raise ValueError(f"keypoint_camera {self.keypoint_camera!r} must be one of cameras {self.cameras} and keypoints > 0")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if not 0 < self.state_dim <= self.max_state_dim:

@@ -11,6 +11,8 @@ import cv2
 import numpy as np
 import torch
 
+from hirobot_sim.scene import fixed_camera, project_to_camera
+
 from .configuration_flow_vla import FlowVLAConfig
 
 IMAGE_EVERY = 5  # episodes hold camera frames at 10 Hz for 50 Hz control
@@ -51,20 +53,27 @@ def skill_targets(ep) -> dict:
 class ChunkSamples(torch.utils.data.Dataset):
     """Every control step of every episode as one sample; ``text_table`` maps labels to embeddings."""
 
-    def __init__(self, episodes: list, cfg: FlowVLAConfig, text_table: dict):
+    def __init__(self, episodes, cfg: FlowVLAConfig, text_table):
+        """``episodes``: any iterable (a generator keeps one full-size episode in memory at a time);
+        ``text_table``: {label: embedding}, or a function that builds it from the sorted labels."""
         self.cfg = cfg
-        self.text_table = text_table
+        self.keypoint_camera = None
         self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
         for e, ep in enumerate(episodes):
             missing = [c for c in cfg.cameras if c not in ep.images]
             if missing:
                 raise ValueError(f"episode {ep.name} has no camera(s) {missing}: wrong domain for this config?")
+            if cfg.keypoint_camera and self.keypoint_camera is None:
+                self.keypoint_camera = fixed_camera(ep.domain, cfg.keypoint_camera)
+                if self.keypoint_camera is None:
+                    raise ValueError(f"{cfg.keypoint_camera!r} is not a fixed camera of {ep.domain}")
             self.images.append(np.stack([resize_frames(ep.images[c], cfg.image_size) for c in cfg.cameras], axis=1))
             self.states.append(ep.state[:, : cfg.state_dim].astype(np.float32))
             self.actions.append(ep.action.astype(np.float32))
             self.labels.append(ep.labels)
             self.targets.append(skill_targets(ep))
             self.index += [(e, k) for k in range(ep.num_steps)]
+        self.text_table = text_table(sorted({lab for labels in self.labels for lab in labels})) if callable(text_table) else text_table
 
     def __len__(self) -> int:
         return len(self.index)
@@ -97,8 +106,12 @@ class ChunkSamples(torch.utils.data.Dataset):
             bx, by, yaw = state[14:17]
             dx, dy = xyz[0] - bx, xyz[1] - by
             xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
+        pixel = project_to_camera(self.keypoint_camera, xyz) if xyz is not None and self.keypoint_camera else None
+        pixel_ok = pixel is not None and bool(np.all(np.abs(pixel) < 1.0))
         return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),
                 "target_valid": torch.tensor(xyz is not None),
+                "target_pixel": torch.tensor(pixel if pixel_ok else np.zeros(2), dtype=torch.float32),
+                "target_pixel_valid": torch.tensor(pixel_ok),
                 "images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
                 "text": self.text_table[self.labels[e][k]],
                 "state": torch.from_numpy(self.states[e][k]),

@@ -59,7 +59,8 @@ class ImageEncoder(nn.Module):
         self.camera_embedding = nn.Parameter(torch.zeros(len(cfg.cameras), 1, d))
         self.grid_embedding = nn.Parameter(torch.randn(1, g * g, d) * 0.02)
 
-    def forward(self, images: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """-> tokens, and the keypoint logits (B, N_cam, K, S/8, S/8) (None without keypoints)."""
         b, n = images.shape[:2]
         x = images.flatten(0, 1) * 2.0 - 1.0                        # (B*N, 3, S, S)
         film = self.film(command).repeat_interleave(n, dim=0)       # (B*N, 2 * sum(widths))
@@ -69,6 +70,7 @@ class ImageEncoder(nn.Module):
             offset += 2 * w
             x = F.gelu(conv(x) * (1 + gamma[..., None, None]) + beta[..., None, None])
         tokens = self.grid_proj(self.pool(x)).flatten(2).transpose(1, 2) + self.grid_embedding  # (B*N, G*G, D)
+        logits = None
         if self.keypoint_logits is not None:
             logits = self.keypoint_logits(x)                        # (B*N, K, h, w)
             h, w = logits.shape[-2:]
@@ -77,8 +79,23 @@ class ImageEncoder(nn.Module):
             xs = torch.linspace(-1, 1, w, device=x.device)
             kp = torch.stack([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], dim=-1)  # (B*N, K, 2)
             tokens = torch.cat([tokens, self.keypoint_proj(kp) + self.keypoint_embedding], dim=1)
+            logits = logits.view(b, n, *logits.shape[1:])
         tokens = tokens.view(b, n, -1, tokens.shape[-1]) + self.camera_embedding
-        return tokens.flatten(1, 2)                                  # (B, N*(G*G+K), D)
+        return tokens.flatten(1, 2), logits                          # (B, N*(G*G+K), D)
+
+
+def heatmap_cross_entropy(logits: torch.Tensor, pixel: torch.Tensor, sigma: float = 0.7) -> torch.Tensor:
+    """Logits (B, h, w) over a feature map, image point (B, 2) as (x, y) in [-1, 1] -> (B,) cross-entropy
+    against a Gaussian of ``sigma`` cells at the point: the map's softmax learns to peak there, with
+    sub-cell precision in its expected position."""
+    b, h, w = logits.shape
+    col = (pixel[:, 0] + 1) * w / 2 - 0.5                          # continuous cell index
+    row = (pixel[:, 1] + 1) * h / 2 - 0.5
+    rows = torch.arange(h, device=logits.device, dtype=torch.float32)
+    cols = torch.arange(w, device=logits.device, dtype=torch.float32)
+    d2 = (rows[None, :, None] - row[:, None, None]) ** 2 + (cols[None, None, :] - col[:, None, None]) ** 2
+    target = torch.softmax(-d2.flatten(1) / (2 * sigma**2), dim=-1)
+    return -(target * logits.flatten(1).log_softmax(-1)).sum(-1)
 
 
 def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
@@ -201,13 +218,14 @@ class FlowVLA(nn.Module):
     # -- prefix --------------------------------------------------------------------------------
     def encode_prefix(self, batch: dict, with_tokens: bool = False):
         """Run the prefix once; returns each expert layer's keys/values over it (the KV cache), and
-        with ``with_tokens`` also the prefix outputs (B, P, D)."""
+        with ``with_tokens`` also the prefix outputs (B, P, D) and the keypoint logits."""
         b = batch["state"].shape[0]
         txt = self.text_proj(batch["text"]).view(b, self.cfg.text_tokens, -1)
         images = batch["images"]
         if self.training and self.cfg.augment_shift:
             images = random_shift(images, self.cfg.augment_shift)
-        img = self.image_encoder(images, txt.mean(1)) + self.prefix_type[0]
+        img, keypoint_logits = self.image_encoder(images, txt.mean(1))
+        img = img + self.prefix_type[0]
         txt = txt + self.prefix_type[1]
         state = (batch["state"] - self.state_mean) / self.state_std
         state_mask = torch.ones_like(state)
@@ -218,7 +236,7 @@ class FlowVLA(nn.Module):
             x = block(x)
         x = self.prefix_norm(x)
         cache = [blk.attn.keys_values(blk.norm1(x)) for blk in self.expert]
-        return (cache, x) if with_tokens else cache
+        return (cache, x, keypoint_logits) if with_tokens else cache
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: list) -> torch.Tensor:
         """x_t (B, H, A_max) noisy normalized actions, t (B,) -> predicted velocity (B, H, A_max)."""
@@ -238,7 +256,7 @@ class FlowVLA(nn.Module):
         t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(a.device) * 0.999 + 0.001
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
         target = noise - a
-        cache, tokens = self.encode_prefix(batch, with_tokens=True)
+        cache, tokens, keypoint_logits = self.encode_prefix(batch, with_tokens=True)
         pred = self.velocity(x_t, t, cache)
         valid = batch.get("action_valid", torch.ones(a.shape[:2], dtype=torch.bool, device=a.device))
         weight = valid[..., None].float() * self.action_mask.float()  # (B, H, A_max)
@@ -251,6 +269,13 @@ class FlowVLA(nn.Module):
             aux = (((where - batch["target_xyz"] * 10.0) ** 2).sum(-1) * ok).sum() / ok.sum().clamp_min(1.0)
             info["target_loss"] = float(aux.detach())
             loss = loss + self.cfg.target_loss_weight * aux
+        if "target_pixel" in batch and self.cfg.keypoint_camera and self.cfg.keypoint_loss_weight:
+            logits = keypoint_logits[:, self.cfg.cameras.index(self.cfg.keypoint_camera), 0]  # (B, h, w)
+            ce = heatmap_cross_entropy(logits, batch["target_pixel"])
+            ok = batch["target_pixel_valid"].float()
+            kp_loss = (ce * ok).sum() / ok.sum().clamp_min(1.0)
+            info["keypoint_loss"] = float(kp_loss.detach())
+            loss = loss + self.cfg.keypoint_loss_weight * kp_loss
         return loss, info
 
     @torch.no_grad()

@@ -20,12 +20,20 @@ import torch
 
 from hirobot_common.training import distributed_setup, train
 
-from hirobot_sim.scene import ARM_JOINTS, DOMAINS, sample_layout
+from hirobot_sim.scene import ARM_JOINTS, DOMAINS, FIXED_CAMERAS, sample_layout
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
 from .data import ChunkSamples
 from .modeling_flow_vla import FlowVLA
+
+# the table's shoulder camera looks past the arm, which hides objects; the low level uses the front one
+LOW_LEVEL_CAMERAS = {"table_bussing": ("front", "wrist")}
+
+
+def default_cameras(domain: str) -> tuple:
+    return LOW_LEVEL_CAMERAS.get(domain, tuple(sample_layout(domain, 0).cameras))
+
 
 def embed_labels(labels) -> dict:
     from .text_encoder import shared_encoder
@@ -63,14 +71,17 @@ def main(argv=None) -> int:
     if n == 0:
         print(f"no successful {args.domain} episodes in {args.demos}", file=sys.stderr)
         return 2
-    episodes = [demos.episode(i) for i in range(n)]
+    first = demos.episode(0)
     overrides = json.loads(args.config)
     layout = sample_layout(args.domain, 0)
-    cfg = FlowVLAConfig(cameras=tuple(layout.cameras), state_dim=episodes[0].state.shape[1],
-                        action_dim=episodes[0].action.shape[1],
-                        relative_action_dims=[a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)],
-                        **overrides)
-    data = ChunkSamples(episodes, cfg, embed_labels(lab for ep in episodes for lab in ep.labels))
+    cameras = overrides.pop("cameras", default_cameras(args.domain))
+    fixed = [c.name for c in FIXED_CAMERAS[args.domain] if c.name in cameras]
+    defaults = {"cameras": cameras, "keypoint_camera": fixed[0] if fixed else "",
+                "state_dim": first.state.shape[1], "action_dim": first.action.shape[1],
+                "relative_action_dims": [a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)]}
+    cfg = FlowVLAConfig(**{**defaults, **overrides})
+    del first
+    data = ChunkSamples((demos.episode(i) for i in range(n)), cfg, embed_labels)  # one full episode in memory at a time
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if rank == 0:

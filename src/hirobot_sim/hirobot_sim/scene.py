@@ -88,7 +88,7 @@ def sample_layout(domain: str, seed: int) -> Layout:
         raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     rng = np.random.default_rng([DOMAINS.index(domain), seed])
     if domain == "table_bussing":
-        lay = Layout(domain, seed, arms=[""], cameras=["shoulder", "wrist"])
+        lay = Layout(domain, seed, arms=[""], cameras=["shoulder", "wrist", "front"])
         lay.containers = [ContainerSpec("bussing_box", "bussing box", (0.18, 0.42, 0.0), (0.1, 0.08, 0.07), "blue"),
                           ContainerSpec("trash_bin", "trash bin", (0.18, -0.42, 0.0), (0.08, 0.08, 0.1), "black")]
         n_trash, n_dish = rng.integers(1, 4), rng.integers(1, 4)
@@ -203,6 +203,51 @@ def _object_xml(o: ObjectSpec) -> str:
             f'condim="4"/></body>')
 
 
+@dataclass(frozen=True)
+class FixedCamera:
+    """A camera fixed in the robot's frame (the world for the table domains, the mobile base for
+    grocery): MuJoCo's pos / xyaxes / fovy."""
+    name: str
+    pos: tuple
+    xyaxes: tuple
+    fovy: float
+
+
+# cameras fixed relative to the robot, so a point in the robot frame has one pixel. Table bussing's
+# shoulder camera looks past the arm, which hides objects at home; its front camera faces the robot
+# across the table and sees every object unoccluded (the low level uses it, the high level the shoulder)
+FIXED_CAMERAS = {
+    "table_bussing": (FixedCamera("shoulder", (-0.35, 0.0, 0.75), (0, -1, 0, 0.75, 0, 0.66), 70.0),
+                      FixedCamera("front", (0.85, 0.0, 0.7), (0, 1, 0, -0.7, 0, 0.55), 58.0)),
+    "sandwich": (FixedCamera("base", (-0.2, 0.0, 0.8), (0, -1, 0, 0.8, 0, 0.6), 70.0),),
+    "grocery": (FixedCamera("base", (-0.25, 0.0, 0.9), (0, -1, 0, 0.75, 0, 0.66), 75.0),),
+}
+
+
+def _camera_xml(cam: FixedCamera) -> str:
+    return (f'<camera name="{cam.name}" pos="{" ".join(map(str, cam.pos))}" '
+            f'xyaxes="{" ".join(map(str, cam.xyaxes))}" fovy="{cam.fovy:g}"/>')
+
+
+def fixed_camera(domain: str, name: str) -> FixedCamera | None:
+    return next((c for c in FIXED_CAMERAS[domain] if c.name == name), None)
+
+
+def project_to_camera(cam: FixedCamera, xyz) -> np.ndarray | None:
+    """Robot-frame point (3,) -> where it appears in a fixed camera, as (x, y) in [-1, 1] (x to the
+    right, y down, image edges at +-1); None if it is behind the camera."""
+    x_axis, y_axis = np.array(cam.xyaxes[:3], float), np.array(cam.xyaxes[3:], float)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis -= x_axis * (x_axis @ y_axis)
+    y_axis /= np.linalg.norm(y_axis)
+    rel = np.asarray(xyz, float) - np.array(cam.pos)
+    depth = -(rel @ np.cross(x_axis, y_axis))  # MuJoCo cameras look along -z
+    if depth <= 1e-6:
+        return None
+    scale = np.tan(np.radians(cam.fovy) / 2) * depth
+    return np.array([(rel @ x_axis) / scale, -(rel @ y_axis) / scale])
+
+
 def scene_xml(lay: Layout) -> str:
     objects = "".join(_object_xml(o) for o in lay.objects)
     static = "".join(_container_xml(c) for c in lay.containers if not c.free)
@@ -210,12 +255,12 @@ def scene_xml(lay: Layout) -> str:
     if lay.domain == "table_bussing":
         robot = arm_xml("", (0, 0, 0), wrist_camera="wrist")
         actuators = arm_actuators("")
-        cameras = '<camera name="shoulder" pos="-0.35 0.0 0.75" xyaxes="0 -1 0 0.75 0 0.66" fovy="70"/>'
+        cameras = "".join(_camera_xml(c) for c in FIXED_CAMERAS[lay.domain])
         extra = ""
     elif lay.domain == "sandwich":
         robot = arm_xml("left_", (0, 0.25, 0), wrist_camera="left_wrist") + arm_xml("right_", (0, -0.25, 0), wrist_camera="right_wrist")
         actuators = arm_actuators("left_") + arm_actuators("right_")
-        cameras = '<camera name="base" pos="-0.2 0.0 0.8" xyaxes="0 -1 0 0.8 0 0.6" fovy="70"/>'
+        cameras = _camera_xml(FIXED_CAMERAS[lay.domain][0])
         extra = ""
     else:
         arms = arm_xml("left_", (0.0, 0.22, 0.2), wrist_camera="left_wrist") + arm_xml("right_", (0.0, -0.22, 0.2), wrist_camera="right_wrist")
@@ -225,7 +270,7 @@ def scene_xml(lay: Layout) -> str:
       <joint name="base_y" type="slide" axis="0 1 0" damping="0"/>
       <joint name="base_yaw" type="hinge" axis="0 0 1" damping="0"/>
       <geom type="box" size="0.25 0.3 0.1" pos="0 0 0.1" rgba="0.3 0.3 0.35 1" {ROBOT}/>
-      <camera name="base" pos="-0.25 0 0.9" xyaxes="0 -1 0 0.75 0 0.66" fovy="75"/>
+      {_camera_xml(FIXED_CAMERAS[lay.domain][0])}
       {arms}
     </body>"""
         actuators = arm_actuators("left_") + arm_actuators("right_")

@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from conftest import run_hirobot
-from hirobot_high.closed_loop import done_from_world, scenarios, summarize
+from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize
 from hirobot_high.intent import HOME, acceptable_commands
 from hirobot_sim.expert import run_task
 from hirobot_sim.tasks import make_task, score_world
@@ -52,14 +52,31 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
     assert "0 episodes to run" in again.stderr
     table = (tmp_path / "table.md").read_text()
     assert "| table_bussing | oracle | 1.00 | 0.00 |" in table
+    assert "| table_bussing | oracle | pause_continue | 1.00 | 0.00 |" in table   # per scenario
+    import cv2
+    for chart in ("ia.png", "tp.png"):
+        img = cv2.imread(str(tmp_path / chart))
+        assert img is not None and img.std() > 10, chart
+    # every wrong command left its frame, and only wrong ones did
+    for r in rows.values():
+        wrong = [p for p in r["predictions"] if not p["ok"]]
+        assert (r["failure_frame"] is not None) == bool(wrong)
+        if wrong:
+            assert cv2.imread(r["failure_frame"]).shape == (224, 224, 3)
 
 
 def test_summary_averages_per_method_and_scenario():
     rows = [{"domain": "d", "method": "m", "scenario": "s", "seed": i, "progress": p, "violations": v, "ia": ia}
             for i, (p, v, ia) in enumerate([(1.0, 0, 1.0), (0.5, 1, 0.5), (0.0, 0, None)])]
+    rows[1]["predictions"] = [{"t": 0.0, "command": "pick up the cup", "ok": True, "after": "clean up", "expected": ["pick up the cup"]},
+                              {"t": 1.0, "command": "pick up the cup", "ok": False, "after": "not the cup",
+                               "expected": ["pick up the bowl"], "frame": "/x/d_m_s_1.png"}]
     s = summarize(rows + [{"domain": "d", "method": "m", "scenario": "s", "seed": 9, "error": "x"}])
     assert s["table"]["d/m"] == {"TP": 0.5, "IA": 0.75, "violations": 1, "episodes": 3}
-    assert s["per_scenario_tp"]["d/m/s"] == 0.5
+    assert s["per_scenario_tp"]["d/m/s"] == 0.5 and s["per_scenario_ia"]["d/m/s"] == 0.75
+    assert s["failures"]["d/m/s"]["seed"] == 1 and s["failures"]["d/m/s"]["after"] == "not the cup"
+    report = markdown(s)
+    assert "| d | m | s | 0.75 | 0.50 |" in report and "![](failures/d_m_s_1.png)" in report
 
 
 def test_scenarios_name_objects_of_the_layout():

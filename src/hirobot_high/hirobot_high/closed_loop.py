@@ -131,7 +131,9 @@ def _low(domain: str):
     return LowLevelRunner(str(LOW_CHECKPOINTS[domain]), threads=1)
 
 
-def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0) -> dict:
+def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
+                failures_dir: str | None = None) -> dict:
+    """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there."""
     world = World(domain, seed)
     layout = world.layout
     scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
@@ -141,7 +143,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
     command, last_high, trigger = None, -1e9, True
-    predictions, commands, lat = [], [], []
+    predictions, commands, lat, failure_frame = [], [], [], None
     steps = int(max_seconds * CONTROL_HZ)
     lo, hi = world.action_limits()
     chunk, row = None, CHUNK_EVERY
@@ -155,8 +157,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
         if high is None:  # flat VLA: the user's latest words are the command
             command = turns[-1][1] if turns[-1][0] == "user" else command
         elif trigger or t - last_high >= HIGH_PERIOD_S:
-            d = high.decide(world.render(OVERVIEW_CAMERA[domain]), turns, intent) if method == "oracle" else \
-                high.decide(world.render(OVERVIEW_CAMERA[domain]), turns)
+            image = world.render(OVERVIEW_CAMERA[domain])
+            d = high.decide(image, turns, intent) if method == "oracle" else high.decide(image, turns)
             lat.append(d.command_s)
             done = done_from_world(world)
             try:
@@ -165,6 +167,12 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 ok = [HOME]
             predictions.append({"t": round(t, 2), "command": d.command, "ok": d.command in ok,
                                 "after": turns[-1][1] if turns[-1][0] == "user" else "", "expected": ok[:3]})
+            if failures_dir and failure_frame is None and d.command not in ok:
+                import cv2
+                failure_frame = str(pathlib.Path(failures_dir) / f"{domain}_{method}_{scenario_name}_{seed}.png")
+                pathlib.Path(failures_dir).mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(failure_frame, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+                predictions[-1]["frame"] = failure_frame
             if d.utterance:
                 turns.append(["robot", d.utterance])
             if d.command != command:
@@ -188,7 +196,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     world.close()
     return {"domain": domain, "method": method, "scenario": scenario_name, "seed": seed, "progress": progress,
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
-            "predictions": predictions, "commands": commands,
+            "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None}
 
 
@@ -203,7 +211,8 @@ def _job(args):
 
 def summarize(rows: list) -> dict:
     table = collections.defaultdict(lambda: {"tp": [], "ia": [], "violations": 0, "n": 0})
-    per_scenario = collections.defaultdict(list)
+    per_scenario = collections.defaultdict(lambda: {"tp": [], "ia": []})
+    failures = {}
     for r in rows:
         if "error" in r:
             continue
@@ -211,21 +220,81 @@ def summarize(rows: list) -> dict:
         cell["tp"].append(r["progress"])
         cell["violations"] += r["violations"]
         cell["n"] += 1
+        sc = per_scenario[(r["domain"], r["method"], r["scenario"])]
+        sc["tp"].append(r["progress"])
         if r["ia"] is not None:
             cell["ia"].append(r["ia"])
-        per_scenario[(r["domain"], r["method"], r["scenario"])].append(r["progress"])
-    return {"table": {f"{d}/{m}": {"TP": round(float(np.mean(c["tp"])), 3), "IA": round(float(np.mean(c["ia"])), 3) if c["ia"] else None,
-                                     "violations": c["violations"], "episodes": c["n"]} for (d, m), c in sorted(table.items())},
-            "per_scenario_tp": {f"{d}/{m}/{s}": round(float(np.mean(v)), 3) for (d, m, s), v in sorted(per_scenario.items())}}
+            sc["ia"].append(r["ia"])
+        wrong = next((p for p in r.get("predictions", []) if not p["ok"]), None)
+        if wrong is not None:  # one example per (domain, method, scenario): the first one met
+            failures.setdefault(f"{r['domain']}/{r['method']}/{r['scenario']}", {"seed": r["seed"], **wrong})
+
+    def mean(v):
+        return round(float(np.mean(v)), 3) if v else None
+
+    return {"table": {f"{d}/{m}": {"TP": mean(c["tp"]), "IA": mean(c["ia"]), "violations": c["violations"],
+                                     "episodes": c["n"]} for (d, m), c in sorted(table.items())},
+            "per_scenario_tp": {f"{d}/{m}/{s}": mean(v["tp"]) for (d, m, s), v in sorted(per_scenario.items())},
+            "per_scenario_ia": {f"{d}/{m}/{s}": mean(v["ia"]) for (d, m, s), v in sorted(per_scenario.items())},
+            "failures": failures}
 
 
-def markdown(summary: dict) -> str:
+def markdown(summary: dict, frames_dir: str = "failures") -> str:
+    """The results table, then IA/TP per scenario, then one wrong command per (domain, method, scenario)
+    with its frame (saved under ``frames_dir``, relative to the Markdown file)."""
     lines = ["| domain | method | IA | TP | violations | episodes |", "|---|---|---|---|---|---|"]
     for key, c in summary["table"].items():
         d, m = key.split("/")
         ia = "n/a" if c["IA"] is None else f"{c['IA']:.2f}"
         lines.append(f"| {d} | {m} | {ia} | {c['TP']:.2f} | {c['violations']} | {c['episodes']} |")
+    if summary.get("per_scenario_tp"):
+        lines += ["", "| domain | method | scenario | IA | TP |", "|---|---|---|---|---|"]
+        for key, tp in summary["per_scenario_tp"].items():
+            ia = summary.get("per_scenario_ia", {}).get(key)
+            lines.append(f"| {' | '.join(key.split('/'))} | {'n/a' if ia is None else f'{ia:.2f}'} | {tp:.2f} |")
+    if summary.get("failures"):
+        lines += ["", "| domain / method / scenario | seed, time | after the user said | it commanded | acceptable were | frame |",
+                  "|---|---|---|---|---|---|"]
+        for key, f in summary["failures"].items():
+            frame = f"![]({frames_dir}/{pathlib.Path(f['frame']).name})" if f.get("frame") else ""
+            lines.append(f"| {key} | {f['seed']}, {f['t']} s | {f['after'] or '(nothing new)'} | {f['command']} | "
+                         f"{'; '.join(f['expected'])} | {frame} |")
     return "\n".join(lines)
+
+
+def bar_chart(summary: dict, metric: str, path) -> None:
+    """Grouped bars of ``metric`` ("IA" or "TP") per domain (groups) and method (colors), like the
+    paper's figures; drawn with OpenCV (no plotting library)."""
+    import cv2
+
+    cells = {tuple(k.split("/")): c[metric] for k, c in summary["table"].items() if c[metric] is not None}
+    if not cells:
+        return
+    domains = sorted({d for d, _ in cells})
+    methods = [m for m in METHODS if any(m == mm for _, mm in cells)]
+    colors = [(60, 60, 200), (60, 160, 60), (200, 120, 40), (40, 160, 200), (150, 60, 150), (120, 120, 120)]
+    w, h, m, legend = 160 + 150 * len(domains) * max(1, len(methods)) // 3, 360, 40, 24 * len(methods)
+    img = np.full((h + legend, w, 3), 255, np.uint8)
+    cv2.line(img, (m, h - m), (w - 10, h - m), (0, 0, 0), 1)
+    for v in (0.0, 0.5, 1.0):
+        y = int(h - m - v * (h - 2 * m))
+        cv2.putText(img, f"{v:.1f}", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.line(img, (m - 4, y), (w - 10, y), (220, 220, 220), 1)
+    group = (w - m - 20) / len(domains)
+    bar = group * 0.8 / max(1, len(methods))
+    for i, d in enumerate(domains):
+        x0 = m + i * group + group * 0.1
+        cv2.putText(img, d, (int(x0), h - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        for j, meth in enumerate(methods):
+            if (d, meth) in cells:
+                top = int(h - m - cells[(d, meth)] * (h - 2 * m))
+                cv2.rectangle(img, (int(x0 + j * bar), top), (int(x0 + (j + 1) * bar) - 2, h - m), colors[j % len(colors)], -1)
+    for j, meth in enumerate(methods):
+        y = h + 16 + 24 * j - 8
+        cv2.rectangle(img, (m, y - 10), (m + 14, y + 2), colors[j % len(colors)], -1)
+        cv2.putText(img, meth, (m + 20, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{metric} per domain and method", (m, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), img)
 
 
 def main(argv=None) -> int:
@@ -251,7 +320,7 @@ def main(argv=None) -> int:
                     continue
                 for method in args.methods.split(","):
                     if (domain, method, name, seed) not in done:
-                        jobs.append((domain, method, name, seed, args.seconds))
+                        jobs.append((domain, method, name, seed, args.seconds, str(out.parent / "failures")))
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool, open(out, "a") as f:
@@ -266,7 +335,9 @@ def main(argv=None) -> int:
     summary = summarize(rows)
     (out.parent / "summary.json").write_text(json.dumps(summary, indent=2))
     (out.parent / "table.md").write_text(markdown(summary) + "\n")
-    print(markdown(summary))
+    for metric in ("IA", "TP"):
+        bar_chart(summary, metric, out.parent / f"{metric.lower()}.png")
+    print(markdown(summary).split("\n\n")[0])
     return 0
 
 

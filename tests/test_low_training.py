@@ -35,7 +35,7 @@ def test_samples_pad_the_chunk_past_the_episode_end(demos):
     from hirobot_sim.episodes import DemoDataset
 
     ep = DemoDataset(demos).episode(0)
-    cfg = FlowVLAConfig(**TINY)
+    cfg = FlowVLAConfig(**TINY, segment_start_boost=0)
     data = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
     last = data[len(data) - 1]
     assert last["images"].shape == (2, 3, 32, 32) and last["actions"].shape == (10, 7)
@@ -43,6 +43,33 @@ def test_samples_pad_the_chunk_past_the_episode_end(demos):
     assert torch.equal(last["actions"][-1], torch.from_numpy(ep.action[-1]))
     first = data[0]
     assert first["action_valid"].all() and torch.equal(first["actions"], torch.from_numpy(ep.action[:10]))
+
+
+def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(demos):
+    import collections
+
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.scene import fixed_camera, project_to_camera, sample_layout
+
+    ep = DemoDataset(demos).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("front", "wrist"), "keypoint_camera": "front"})
+    seen = []
+    data = ChunkSamples(iter([ep]), cfg, lambda labels: seen.append(labels) or {lab: torch.zeros(384) for lab in labels})
+    assert seen == [sorted(set(ep.labels))]               # the text table is built from every label, once
+    drawn = collections.Counter(k for _, k in data.index)
+    seg = ep.segments[0]
+    assert drawn[seg["start"]] == 1 + cfg.segment_start_boost and drawn[seg["start"] + cfg.segment_start_steps] == 1
+    assert len(data) == ep.num_steps + cfg.segment_start_boost * sum(
+        min(cfg.segment_start_steps, s["end"] - s["start"]) for s in ep.segments)
+    # a pick's sample points at the object the label names, in the front camera
+    layout = sample_layout("table_bussing", ep.seed)
+    pick = next(s for s in ep.segments if s["label"].startswith("pick up"))
+    obj = next(o for o in layout.objects if pick["label"] == f"pick up the {o.color} {o.kind}")
+    sample = data[data.index.index((0, pick["start"]))]
+    expected = project_to_camera(fixed_camera("table_bussing", "front"), obj.pos)
+    assert sample["target_pixel_valid"] and torch.allclose(sample["target_pixel"], torch.tensor(expected, dtype=torch.float32))
+    assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(obj.pos, dtype=torch.float32))
 
 
 def free_port() -> int:

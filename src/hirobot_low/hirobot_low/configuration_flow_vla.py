@@ -39,6 +39,12 @@ class FlowVLAConfig:
         commanded object (or destination) is, to find that object ("" for none). This is the direct
         signal that teaches the FiLM-conditioned encoder which object the words name; keypoint_loss_weight
         weighs it. Training only, like the target loss.
+      segment_start_boost, segment_start_steps: training samples from the first ``segment_start_steps``
+        control steps of every skill segment are drawn ``1 + segment_start_boost`` times as often. There
+        the arm stands still and only the words and the image say where to go; everywhere else,
+        continuing the current motion explains most of the chunk, and a policy that learns that
+        shortcut never leaves home (BC's copycat problem; measured: 15-37 cm off at segment starts,
+        3 cm mid-segment, without the boost).
       text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
     Inference
       num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
@@ -68,6 +74,8 @@ class FlowVLAConfig:
     target_loss_weight: float = 0.2
     keypoint_camera: str = ""
     keypoint_loss_weight: float = 1.0
+    segment_start_boost: int = 3
+    segment_start_steps: int = 25
     text_dim: int = 384
     text_tokens: int = 2
     dropout: float = 0.0

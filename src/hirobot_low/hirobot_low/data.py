@@ -73,6 +73,10 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.labels.append(ep.labels)
             self.targets.append(skill_targets(ep))
             self.index += [(e, k) for k in range(ep.num_steps)]
+            for seg in ep.segments:  # see FlowVLAConfig.segment_start_boost
+                start = seg["start"]
+                early = range(start, min(seg["end"], start + cfg.segment_start_steps))
+                self.index += [(e, k) for k in early] * cfg.segment_start_boost
         self.text_table = text_table(sorted({lab for labels in self.labels for lab in labels})) if callable(text_table) else text_table
 
     def __len__(self) -> int:

@@ -22,7 +22,7 @@ from hirobot_low.configuration_flow_vla import FlowVLAConfig
 from hirobot_low.data import image_tensor
 from hirobot_low.modeling_flow_vla import FlowVLA
 
-SETUPS = {"table_bussing (2 cameras, 7-D)": (("shoulder", "wrist"), 7, 7),
+SETUPS = {"table_bussing (2 cameras, 7-D)": (("front", "wrist"), 7, 7),
           "sandwich (3 cameras, 14-D)": (("base", "left_wrist", "right_wrist"), 14, 14),
           "grocery (3 cameras, 16-D)": (("base", "left_wrist", "right_wrist"), 17, 16)}
 

@@ -47,7 +47,7 @@ def test_prefix_does_not_see_actions_and_actions_see_the_prefix():
     base = model.velocity(x, t, cache)
     # changing the noisy actions leaves the prefix cache untouched (it is computed without them) ...
     again = model.encode_prefix(b)
-    assert all(torch.equal(k1, k2) and torch.equal(v1, v2) for (k1, v1), (k2, v2) in zip(cache, again))
+    assert all(torch.equal(k1, k2) and torch.equal(v1, v2) for (k1, v1), (k2, v2) in zip(cache.kv, again.kv))
     # ... while changing the observation changes the predicted velocity, and so does one action token
     other = dict(b, text=torch.randn(3, cfg.text_dim))
     assert not torch.allclose(model.velocity(x, t, model.encode_prefix(other)), base)
@@ -97,7 +97,7 @@ def test_keypoint_loss_teaches_the_map_to_find_the_named_spot():
     pixel = torch.tensor([[-0.5, 0.5], [0.6, -0.4]])
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     for _ in range(150):
-        _, _, logits = model.encode_prefix(b, with_tokens=True)
+        _, _, logits, _ = model.encode_prefix(b, with_tokens=True)
         loss = heatmap_cross_entropy(logits[:, 0, 0], pixel).mean()
         opt.zero_grad()
         loss.backward()

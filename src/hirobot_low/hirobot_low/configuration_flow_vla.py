@@ -33,7 +33,11 @@ class FlowVLAConfig:
       target_loss_weight: weight of an auxiliary loss during training: the command tokens, after the
         prefix transformer, regress where the commanded object (or destination) is, in the robot's
         frame, known from the simulator. It teaches the prefix to find the object the words name;
-        inference never needs it.
+        at inference only through goal_conditioning.
+      goal_conditioning: the predicted target point (the target head's output) also conditions every
+        action token of the expert, added to its flow-time embedding, so the expert is told where the
+        command points instead of having to find it by attention (which, measured, it did not: at
+        segment starts its samples went to different objects).
       keypoint_camera: a camera fixed in the robot frame (see ``hirobot_sim.scene.FIXED_CAMERAS``) whose
         first keypoint map is trained, with a cross-entropy against a Gaussian at the pixel where the
         commanded object (or destination) is, to find that object ("" for none). This is the direct
@@ -71,7 +75,8 @@ class FlowVLAConfig:
     image_grid: int = 4
     keypoints: int = 16
     augment_shift: int = 0
-    target_loss_weight: float = 0.2
+    target_loss_weight: float = 1.0
+    goal_conditioning: bool = True
     keypoint_camera: str = ""
     keypoint_loss_weight: float = 1.0
     segment_start_boost: int = 3

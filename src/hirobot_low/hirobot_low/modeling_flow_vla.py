@@ -18,6 +18,7 @@ Arm-joint actions can be predicted relative to the current joint state (``relati
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -107,6 +108,12 @@ def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
     return out.view(b, n, c, s, s)
 
 
+class PrefixCache(NamedTuple):
+    """What the action expert needs from the prefix, computed once per chunk."""
+    kv: list                  # per expert layer: keys, values (B, h, P, D/h) over the prefix tokens
+    goal: torch.Tensor        # (B, D) conditioning from where the command's target is predicted to be
+
+
 class Attention(nn.Module):
     def __init__(self, d: int, heads: int):
         super().__init__()
@@ -171,7 +178,10 @@ class FlowVLA(nn.Module):
         self.action_pos = nn.Parameter(torch.randn(1, cfg.horizon, d) * 0.02)
         self.expert = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.expert_layers))
         self.action_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.max_action_dim))
-        self.target_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))  # training-only auxiliary
+        self.target_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))  # where the command points
+        self.goal_proj = nn.Linear(3, d)
+        nn.init.zeros_(self.goal_proj.weight)  # a model warm-started without it begins unchanged
+        nn.init.zeros_(self.goal_proj.bias)
         # normalization statistics travel with the weights
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
@@ -235,14 +245,18 @@ class FlowVLA(nn.Module):
         for block in self.prefix:
             x = block(x)
         x = self.prefix_norm(x)
-        cache = [blk.attn.keys_values(blk.norm1(x)) for blk in self.expert]
-        return (cache, x, keypoint_logits) if with_tokens else cache
+        n_img = x.shape[1] - self.cfg.text_tokens - 1
+        where = self.target_head(x[:, n_img:n_img + self.cfg.text_tokens].mean(1))  # (B, 3), in 0.1 m
+        # detached: the target head stays a plain position estimate, trained by the target loss alone
+        goal = self.goal_proj(where.detach()) if self.cfg.goal_conditioning else torch.zeros_like(x[:, 0])
+        cache = PrefixCache([blk.attn.keys_values(blk.norm1(x)) for blk in self.expert], goal)
+        return (cache, x, keypoint_logits, where) if with_tokens else cache
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: list) -> torch.Tensor:
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: PrefixCache) -> torch.Tensor:
         """x_t (B, H, A_max) noisy normalized actions, t (B,) -> predicted velocity (B, H, A_max)."""
         h = self.action_in(x_t) + self.action_pos[:, : x_t.shape[1]]
-        h = h + self.time_mlp(sinusoidal(t, self.cfg.d_model))[:, None]
-        for block, kv in zip(self.expert, cache):
+        h = h + (self.time_mlp(sinusoidal(t, self.cfg.d_model)) + cache.goal)[:, None]
+        for block, kv in zip(self.expert, cache.kv):
             h = block(h, extra_kv=kv)
         return self.action_out(h) * self.action_mask
 
@@ -256,15 +270,13 @@ class FlowVLA(nn.Module):
         t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(a.device) * 0.999 + 0.001
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
         target = noise - a
-        cache, tokens, keypoint_logits = self.encode_prefix(batch, with_tokens=True)
+        cache, tokens, keypoint_logits, where = self.encode_prefix(batch, with_tokens=True)
         pred = self.velocity(x_t, t, cache)
         valid = batch.get("action_valid", torch.ones(a.shape[:2], dtype=torch.bool, device=a.device))
         weight = valid[..., None].float() * self.action_mask.float()  # (B, H, A_max)
         loss = ((pred - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
         info = {"loss": float(loss.detach())}
         if "target_xyz" in batch and self.cfg.target_loss_weight:
-            n_img = tokens.shape[1] - self.cfg.text_tokens - 1
-            where = self.target_head(tokens[:, n_img:n_img + self.cfg.text_tokens].mean(1))  # (B, 3), in 0.1 m
             ok = batch["target_valid"].float()
             aux = (((where - batch["target_xyz"] * 10.0) ** 2).sum(-1) * ok).sum() / ok.sum().clamp_min(1.0)
             info["target_loss"] = float(aux.detach())

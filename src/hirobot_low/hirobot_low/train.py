@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="{}", help="JSON overrides of FlowVLAConfig fields")
     ap.add_argument("--log-every", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=1000)
+    ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch default)")
     args = ap.parse_args(argv)
@@ -84,6 +85,13 @@ def main(argv=None) -> int:
     data = ChunkSamples((demos.episode(i) for i in range(n)), cfg, embed_labels)  # one full episode in memory at a time
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
+    if args.init and not (out / "train_state.pt").is_file():
+        from safetensors.torch import load_file
+
+        missing, unexpected = model.load_state_dict(load_file(pathlib.Path(args.init) / "model.safetensors"), strict=False)
+        if unexpected:
+            raise SystemExit(f"--init {args.init}: weights this model has no place for: {unexpected}")
+        print(f"initialized from {args.init}; new: {missing or 'nothing'}", file=sys.stderr)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
         print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "

@@ -116,3 +116,18 @@ def test_decoded_wordpieces_read_as_sentences():
 
     assert tidy("sorry, i didn ' t understand that. could you say it again ?") == CLARIFY
     assert tidy("ok, i ' ll get the kitkat too .") == "Ok, I'll get the KitKat too."
+
+
+def test_unintelligible_words_are_told_apart_from_what_users_really_say():
+    import json
+    import pathlib
+
+    from hirobot_high.data import unintelligible
+    from hirobot_speech.stt import expected_phrases
+
+    for text in ("blorp zzkx qwv", "¿dónde está la biblioteca?", "zzzz", "", "1234"):
+        assert unintelligible(text), text
+    rows = [json.loads(line) for line in (pathlib.Path(__file__).parent / "data" / "handwritten_interactions.jsonl").open()]
+    real = [s for r in rows if r["scenario"] != "unclear" for s in r["said"]]
+    assert real and not [s for s in real if unintelligible(s)]
+    assert not [p for p in expected_phrases() if unintelligible(p)]   # every generator phrasing, object names filled in

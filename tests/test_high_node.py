@@ -60,6 +60,8 @@ def test_replans_at_once_on_an_interjection_and_every_second_otherwise(spawn, tm
     periodic = [r for r in rows(out["commands"]) if r["trigger"] == PERIODIC]
     gaps = [(b["t"] - a["t"]) / 1e9 for a, b in zip(periodic, periodic[1:])]
     assert len(periodic) >= 3 and all(0.8 < g < 1.5 for g in gaps), gaps
+    periodic_seqs = {r["seq"] for r in periodic}  # and a periodic rerun never speaks: answers come once
+    assert not any(u["command_seq"] in periodic_seqs for u in rows(out["utterances"]))
     # an interjection: a new command at once, not at the next tick
     assert run_hirobot("say", "--expect", "2", "leave the bowl where it is").returncode == 0
     heard = wait_rows(out["heard"], lambda r: True)[0]

@@ -173,7 +173,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 pathlib.Path(failures_dir).mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(failure_frame, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
                 predictions[-1]["frame"] = failure_frame
-            if d.utterance:
+            if d.utterance and trigger:  # answers user words once, as the node does
                 turns.append(["robot", d.utterance])
             if d.command != command:
                 turns.append(["command", d.command])

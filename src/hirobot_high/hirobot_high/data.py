@@ -49,6 +49,19 @@ def token_ids(text: str) -> list[int]:
     return encoder().tokenizer.encode(text).ids[1:-1]
 
 
+def unintelligible(text: str) -> bool:
+    """True when under half of the words are English words MiniLM knows whole (gibberish, other
+    languages): then the robot asks again, whatever the model would make of it."""
+    import re
+
+    words = re.findall(r"[^\W\d_]+", text.lower())
+    if not words:
+        return True
+    vocab = encoder().tokenizer
+    known = sum(w.isascii() and vocab.token_to_id(w) is not None for w in words)
+    return known < 0.5 * len(words)
+
+
 def domain_skills(domain: str, seeds=range(200)) -> list[str]:
     """Every command the oracle can ask for in a domain (library tasks, and each object taken alone)."""
     from hirobot_sim.expert import pick_label, place_label

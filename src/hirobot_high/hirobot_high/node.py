@@ -142,6 +142,10 @@ class HighLevelNode(Node):
             self.command_pub.publish(cmd)
 
         decision = self.policy.decide(image, turns, on_command=publish)
+        # the robot answers user words once; a periodic rerun only updates the command (the model may
+        # still emit an answer there, e.g. "Ok, continuing." again: it is not said twice)
+        if trigger == Command.TRIGGER_PERIODIC:
+            decision.utterance = ""
         with self.lock:
             if decision.utterance:
                 self.turns.append(["robot", decision.utterance])

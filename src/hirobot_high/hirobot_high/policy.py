@@ -15,8 +15,9 @@ import torch
 from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import HiVLMConfig
-from .data import encode_turns, image_tensor, token_ids
+from .data import encode_turns, image_tensor, token_ids, unintelligible
 from .modeling_hi_vlm import CLS, SEP, HiVLM
+from .pgen import CLARIFY
 
 
 def load_high_level(path) -> tuple[HiVLM, dict]:
@@ -117,5 +118,7 @@ class HighLevelRunner:
             utt.append(choice)
             token = torch.tensor([choice])
         utterance = tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in utt]))
+        if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
+            utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
         return Decision(self.trie.labels[tuple(cmd)], utterance, t_prefill, t_cmd, time.perf_counter() - t0,
                         len(cmd) + 1, len(utt) + 1)

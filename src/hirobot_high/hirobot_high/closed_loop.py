@@ -181,7 +181,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 row = CHUNK_EVERY  # a new command is acted on at once
             command, last_high, trigger = d.command, t, False
         if row >= CHUNK_EVERY:
-            chunk, _ = low.chunk(world.images(), world.state(), command)
+            chunk, _ = low.chunk(world.images(low.cfg.cameras), world.state(), command)
             row = 0
         world.step(np.clip(chunk[row], lo, hi))
         row += 1

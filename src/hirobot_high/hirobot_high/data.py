@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import random
+import re
 
 import numpy as np
 import torch
@@ -52,8 +53,6 @@ def token_ids(text: str) -> list[int]:
 def unintelligible(text: str) -> bool:
     """True when under half of the words are English words MiniLM knows whole (gibberish, other
     languages): then the robot asks again, whatever the model would make of it."""
-    import re
-
     words = re.findall(r"[^\W\d_]+", text.lower())
     if not words:
         return True

@@ -56,7 +56,7 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     steps_left = max(1, int(TIME_LIMIT[step[1]] * time_scale * CONTROL_HZ))
     low, high = world.action_limits()
     while steps_left > 0:
-        actions, _ = runner.chunk(world.images(), world.state(), step[0])
+        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0])
         for a in actions[:REPLAN_EVERY]:
             world.step(np.clip(a, low, high))
             steps_left -= 1

@@ -270,7 +270,7 @@ class FlowVLA(nn.Module):
         t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(a.device) * 0.999 + 0.001
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
         target = noise - a
-        cache, tokens, keypoint_logits, where = self.encode_prefix(batch, with_tokens=True)
+        cache, _, keypoint_logits, where = self.encode_prefix(batch, with_tokens=True)
         pred = self.velocity(x_t, t, cache)
         valid = batch.get("action_valid", torch.ones(a.shape[:2], dtype=torch.bool, device=a.device))
         weight = valid[..., None].float() * self.action_mask.float()  # (B, H, A_max)

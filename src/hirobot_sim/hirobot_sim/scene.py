@@ -215,7 +215,7 @@ class FixedCamera:
 
 # cameras fixed relative to the robot, so a point in the robot frame has one pixel. Table bussing's
 # shoulder camera looks past the arm, which hides objects at home; its front camera faces the robot
-# across the table and sees every object unoccluded (the low level uses it, the high level the shoulder)
+# across the table and sees every object unoccluded (both policies use it)
 FIXED_CAMERAS = {
     "table_bussing": (FixedCamera("shoulder", (-0.35, 0.0, 0.75), (0, -1, 0, 0.75, 0, 0.66), 70.0),
                       FixedCamera("front", (0.85, 0.0, 0.7), (0, 1, 0, -0.7, 0, 0.55), 58.0)),

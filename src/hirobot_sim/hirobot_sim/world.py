@@ -215,8 +215,9 @@ class World:
         self.renderer.update_scene(self.data, camera)
         return self.renderer.render().copy()
 
-    def images(self) -> dict[str, np.ndarray]:
-        return {c: self.render(c) for c in self.layout.cameras}
+    def images(self, cameras=None) -> dict[str, np.ndarray]:
+        """{camera: image} of ``cameras`` (default: all of the layout's)."""
+        return {c: self.render(c) for c in (self.layout.cameras if cameras is None else cameras)}
 
     def close(self) -> None:
         if self.renderer is not None:

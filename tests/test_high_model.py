@@ -131,3 +131,119 @@ def test_unintelligible_words_are_told_apart_from_what_users_really_say():
     real = [s for r in rows if r["scenario"] != "unclear" for s in r["said"]]
     assert real and not [s for s in real if unintelligible(s)]
     assert not [p for p in expected_phrases() if unintelligible(p)]   # every generator phrasing, object names filled in
+
+
+def test_scene_targets_follow_the_skill_history_of_a_demo():
+    from hirobot_high.data import scene_labels, scene_targets
+    from hirobot_sim.episodes import Episode
+    from hirobot_sim.expert import pick_label, place_label
+    from hirobot_sim.scene import sample_layout
+    from hirobot_sim.tasks import make_task
+
+    layout = sample_layout("table_bussing", 3)
+    a, b = layout.objects[0].id, layout.objects[1].id
+    pick_a, pick_b = pick_label(layout, a), pick_label(layout, b)
+    segments = [{"label": pick_a, "start": 0, "end": 100}, {"label": pick_a, "start": 100, "end": 200},  # retried grasp
+                {"label": "go higher", "start": 200, "end": 240},
+                {"label": place_label(layout, a, "trash_bin"), "start": 240, "end": 340},
+                {"label": pick_b, "start": 340, "end": 440}]
+    steps = np.arange(0, 500, 5)
+    ep = Episode(name="e", domain="table_bussing", seed=3, task=make_task(layout, "bus_all"), success=True,
+                 images={}, image_steps=steps, state=np.zeros((500, 7)), action=np.zeros((500, 7)),
+                 labels=[""] * 500, segments=segments)
+    labels = scene_labels(["table_bussing", "grocery"])
+    k = len(labels)
+    targets = scene_targets(ep, labels)
+    assert set(targets) == set(range(len(steps)))
+
+    def at(step):
+        target, weight = targets[int(step // 5)]
+        return ({labels[i] for i in range(k) if target[i]}, {labels[i] for i in range(k) if target[k + i]},
+                {labels[i] for i in range(k) if weight[i] == 0})
+
+    everything = {pick_label(layout, o.id) for o in layout.objects}
+    assert at(50) == (everything, set(), {pick_a})        # its own pick under way: unknown
+    assert at(150) == (everything, set(), {pick_a})       # the first grasp failed: still there
+    assert at(220) == (everything - {pick_a}, {pick_a}, set())   # held through the corrective motion
+    assert at(300)[1] == {pick_a}
+    assert at(400) == (everything - {pick_a}, set(), {pick_b})   # put away
+    assert at(460) == (everything - {pick_a, pick_b}, {pick_b}, set())
+    assert "pick up the KitKat" in labels and not targets[0][0][labels.index("pick up the KitKat")]
+
+
+def test_scene_head_learns_which_object_the_image_shows():
+    torch.manual_seed(0)
+    vocab = build_vocab(SKILLS + UTTERANCES)
+    cfg = HiVLMConfig(vocab=vocab, scene_labels=("pick up the red bowl", "pick up the blue plate"), **SMALL)
+    model = HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach())
+    rng = np.random.default_rng(0)
+
+    def scene_batch(n):
+        items = []
+        for _ in range(n):
+            present = rng.integers(0, 2, 2)
+            item = sample(cfg, [["user", "clean the table"]], SKILLS[0], "")
+            img = torch.full((3, 32, 32), 0.5)
+            for j, color in enumerate(([1.0, 0.1, 0.1], [0.1, 0.1, 1.0])):
+                if present[j]:  # a patch of that color somewhere
+                    y, x = rng.integers(0, 24, 2)
+                    img[:, y:y + 8, x:x + 8] = torch.tensor(color)[:, None, None]
+            item["images"] = img
+            item["scene"] = torch.tensor([*present, 0, 0], dtype=torch.float32)
+            item["scene_weight"] = torch.ones(4)
+            items.append(item)
+        return collate(items)
+
+    test = scene_batch(64)
+    model.eval()
+    with torch.no_grad():
+        prefix, _ = model.embed_prefix(test)
+        before = ((model.scene_logits(prefix[:, :4]) > 0).float() == test["scene"])[:, :2].float().mean()
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    for _ in range(150):
+        loss, info = model(scene_batch(16))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert {"scene_loss", "next_token_loss"} <= set(info)
+    model.eval()
+    with torch.no_grad():
+        prefix, _ = model.embed_prefix(test)
+        after = ((model.scene_logits(prefix[:, :4]) > 0).float() == test["scene"])[:, :2].float().mean()
+    assert after > 0.9 and after > before + 0.2, (before, after)
+
+
+def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
+    from hirobot_high.policy import affordable_skills, put_object
+
+    labels = ("pick up the red bowl", "pick up the blue plate", "pick up one slice of bread")
+    skills = [*labels, "put the bowl in the bussing box", "put the plate in the bussing box",
+              "put the bread on top", "go back to home position"]
+    assert put_object("put the roast beef on the bread") == "roast beef" and put_object(labels[0]) is None
+    # the bowl is gone, the plate is there, nothing is held: pick the plate or go home
+    scene = torch.tensor([0.1, 0.9, 0.2, 0.0, 0.0, 0.1])
+    assert affordable_skills(skills, labels, scene) == ["pick up the blue plate", "go back to home position"]
+    # the command under way stays allowed whatever the head says (its own pick hides the object)
+    assert "pick up the red bowl" in affordable_skills(skills, labels, scene, keep="pick up the red bowl")
+    # a slice of bread in the gripper: only its puts
+    held = torch.tensor([0.9, 0.9, 0.9, 0.0, 0.0, 0.8])
+    assert affordable_skills(skills, labels, held) == ["put the bread on top", "go back to home position"]
+
+    # wired into decoding: a head that sees no red bowl never lets the model ask for it
+    torch.manual_seed(1)
+    vocab = build_vocab(SKILLS + UTTERANCES)
+    cfg = HiVLMConfig(vocab=vocab, scene_labels=("pick up the red bowl", "pick up the blue plate"), **SMALL)
+    model = HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach())
+    with torch.no_grad():
+        model.scene_head.weight.zero_()
+        model.scene_head.bias.copy_(torch.tensor([-9.0, 9.0, -9.0, -9.0]))   # no bowl, a plate, nothing held
+        for word in ("pick", "up", "the", "red", "bowl"):  # and it wants the red bowl
+            model.out_bias[model.vocab_ids.tolist().index(encoder().tokenizer.token_to_id(word))] = 50.0
+    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    image = np.zeros((64, 64, 3), np.uint8)
+    free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    grounded = HighLevelRunner(tmp_path / "ck", "table_bussing")
+    for words in ["clean the table", "get the bowl", "stop"]:
+        assert free.decide(image, [["user", words]]).command == "pick up the red bowl"
+        assert grounded.decide(image, [["user", words]]).command in ("pick up the blue plate", "go back to home position")

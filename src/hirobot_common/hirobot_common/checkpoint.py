@@ -58,3 +58,20 @@ def load_checkpoint(path, model_type: str, config_cls, model_cls, what: str, how
         if tensor.is_floating_point() and not torch.isfinite(tensor).all():
             raise CheckpointError(f"{path}: weight {name} holds NaN or inf")
     return model.eval(), doc.get("meta", {})
+
+
+def warm_start(model, path) -> list[str]:
+    """Load a checkpoint's weights into ``model`` before training (``--init``): layers the checkpoint
+    lacks keep their fresh init and are returned; weights the model has no place for are an error."""
+    from safetensors.torch import load_file
+
+    path = pathlib.Path(path)
+    if not (path / "model.safetensors").is_file():
+        raise CheckpointError(f"--init {path}: no model.safetensors there")
+    try:
+        missing, unexpected = model.load_state_dict(load_file(str(path / "model.safetensors")), strict=False)
+    except RuntimeError as exc:  # a shape mismatch
+        raise CheckpointError(f"--init {path} does not fit this model: {str(exc)[:300]}") from None
+    if unexpected:
+        raise CheckpointError(f"--init {path}: weights this model has no place for: {unexpected}")
+    return missing

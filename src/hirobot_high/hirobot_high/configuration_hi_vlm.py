@@ -31,6 +31,12 @@ class HiVLMConfig:
       max_command_tokens, max_utterance_tokens: decoding limits.
     Architecture
       d_model, n_heads, layers, ff_mult: the prefix-LM transformer (prefix bidirectional, suffix causal).
+    Grounding (training only)
+      scene_labels: the pick commands of every domain. An auxiliary head on the image tokens says, for
+        each, whether that object is still to be picked and whether it is in the gripper (max over
+        tokens, binary cross-entropy against the demo's skill history): the answer's cross-entropy
+        alone leaves the colors unlearned ("the white napkin" for a beige one). Empty: no head.
+      scene_loss_weight: its weight beside the next-token loss.
     Training
       lr, warmup_steps, betas, weight_decay, grad_clip, ema_decay: the low level's recipe.
     """
@@ -45,6 +51,8 @@ class HiVLMConfig:
     vocab: tuple = ()
     max_command_tokens: int = 16
     max_utterance_tokens: int = 32
+    scene_labels: tuple = ()
+    scene_loss_weight: float = 0.5
     d_model: int = 256
     n_heads: int = 4
     layers: int = 3
@@ -59,6 +67,7 @@ class HiVLMConfig:
 
     def __post_init__(self):
         self.vocab = tuple(int(v) for v in self.vocab)
+        self.scene_labels = tuple(self.scene_labels)
         self.betas = tuple(self.betas)
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads}")

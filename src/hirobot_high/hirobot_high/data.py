@@ -81,6 +81,51 @@ def domain_skills(domain: str, seeds=range(200)) -> list[str]:
     return sorted(labels)
 
 
+def scene_labels(domains) -> list[str]:
+    """The grounding head's labels: every pick command of the domains."""
+    return sorted({s for d in domains for s in domain_skills(d) if s.startswith("pick up")})
+
+
+def scene_targets(ep: Episode, labels: list[str]) -> dict:
+    """{frame index: (target (2K,), weight (2K,)) float32} for every camera frame of a demo: per label,
+    whether such an object is still to be picked, then whether it is in the gripper, from the skill
+    history. While its own pick is under way the object's two entries are unknown (weight 0)."""
+    import bisect
+
+    from hirobot_sim.expert import pick_label
+
+    layout = sample_layout(ep.domain, ep.seed)
+    index = {label: i for i, label in enumerate(labels)}
+    k = len(labels)
+    remaining, held = np.zeros(k, np.float32), np.zeros(k, np.float32)
+    for o in layout.objects:
+        if pick_label(layout, o.id) in index:
+            remaining[index[pick_label(layout, o.id)]] += 1
+    # (from control step, objects still to pick, object held, label being picked)
+    timeline = [(0, remaining.copy(), held.copy(), None)]
+    segments = sorted(ep.segments, key=lambda seg: seg["start"])
+    for i, seg in enumerate(segments):
+        label = seg["label"]
+        timeline.append((seg["start"], remaining.copy(), held.copy(), index.get(label)))
+        retried = i + 1 < len(segments) and segments[i + 1]["label"] == label  # the grasp failed: tried again
+        if label in index and not retried:
+            remaining[index[label]] -= 1
+            held[:] = 0
+            held[index[label]] = 1
+        elif label.startswith("put "):
+            held[:] = 0
+        timeline.append((seg["end"], remaining.copy(), held.copy(), None))
+    starts = [t[0] for t in timeline]
+    out = {}
+    for f, step in enumerate(ep.image_steps):
+        _, rem, hold, picking = timeline[bisect.bisect_right(starts, int(step)) - 1]
+        weight = np.ones(2 * k, np.float32)
+        if picking is not None:
+            weight[[picking, k + picking]] = 0
+        out[f] = (np.concatenate([rem > 0, hold > 0]).astype(np.float32), weight)
+    return out
+
+
 def build_vocab(texts) -> list[int]:
     ids = {CLS, SEP, PAD, 100}  # 100: [UNK]
     for t in texts:
@@ -137,11 +182,12 @@ def overview_frames(ep: Episode, indices, size: int) -> dict:
 
 
 def demo_conversations(demos, domains, size: int, generator: Generator, synthetic: bool = True,
-                       evaluation: bool = False, episodes_per_domain: int = 0, seed: int = 0):
-    """(examples, frames) from a DemoDataset folder, one episode in memory at a time."""
+                       evaluation: bool = False, episodes_per_domain: int = 0, seed: int = 0, labels=()):
+    """(examples, frames, scene targets, episodes) from a DemoDataset folder, one episode in memory at
+    a time; frames and targets are keyed by (episode name, frame index), targets only given ``labels``."""
     from hirobot_sim.episodes import DemoDataset
 
-    examples, frames, count = [], {}, 0
+    examples, frames, scenes, count = [], {}, {}, 0
     for domain in domains:
         ds = DemoDataset(demos, domain=domain)
         n = min(len(ds), episodes_per_domain) if episodes_per_domain else len(ds)
@@ -149,9 +195,12 @@ def demo_conversations(demos, domains, size: int, generator: Generator, syntheti
             ep = ds.episode(i)
             exs = build_examples([ep], generator, evaluation=evaluation, synthetic=synthetic, seed=seed + count)
             frames.update(overview_frames(ep, [e.frame for e in exs], size))
+            if labels:
+                targets = scene_targets(ep, list(labels))
+                scenes.update({(ep.name, e.frame): targets[e.frame] for e in exs})
             examples += exs
             count += 1
-    return examples, frames, count
+    return examples, frames, scenes, count
 
 
 def image_tensor(image: np.ndarray, size: int) -> torch.Tensor:
@@ -213,12 +262,15 @@ def collate(items: list) -> dict:
         m = len(it["suffix"])
         out["suffix"][i, :m] = it["suffix"]
         out["suffix_mask"][i, :m] = True
+    if "scene" in items[0]:
+        out["scene"] = torch.stack([it["scene"] for it in items])
+        out["scene_weight"] = torch.stack([it["scene_weight"] for it in items])
     return out
 
 
 class Conversations(torch.utils.data.Dataset):
-    def __init__(self, examples: list[Example], frames: dict, cfg: HiVLMConfig):
-        self.examples, self.frames, self.cfg = examples, frames, cfg
+    def __init__(self, examples: list[Example], frames: dict, cfg: HiVLMConfig, scenes: dict | None = None):
+        self.examples, self.frames, self.cfg, self.scenes = examples, frames, cfg, scenes or {}
         self.index = {tok: i for i, tok in enumerate(cfg.vocab)}
 
     def __len__(self) -> int:
@@ -229,4 +281,7 @@ class Conversations(torch.utils.data.Dataset):
         item = encode_turns(ex.turns, self.cfg)
         item["images"] = torch.from_numpy(self.frames[(ex.episode, ex.frame)]).float().div_(255.0)
         item["suffix"] = answer_tokens(ex.command, ex.utterance, self.cfg, self.index)
+        if self.scenes:
+            target, weight = self.scenes[(ex.episode, ex.frame)]
+            item["scene"], item["scene_weight"] = torch.from_numpy(target), torch.from_numpy(weight)
         return item

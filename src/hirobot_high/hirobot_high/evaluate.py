@@ -30,12 +30,12 @@ from .pgen import Generator
 HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "handwritten_interactions.jsonl"
 
 
-def make_policy(method: str, checkpoint: str | None, domain: str):
+def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint, domain)
+    return HighLevelRunner(checkpoint, domain, affordances=affordances)
 
 
 def planned_segments(ep) -> list:
@@ -108,6 +108,39 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
 
 
+def evaluate_grounding(runner, demos, domain: str, episodes: int = 20, every: int = 5) -> dict:
+    """How well the grounding head sees the scene on held-out frames: per label of this domain, is
+    the object still to pick (accuracy, and the F1 of "there"), and which object is held (exact)."""
+    import torch
+
+    from .data import image_tensor, scene_targets
+
+    labels = list(runner.cfg.scene_labels)
+    k = len(labels)
+    mine = [i for i, label in enumerate(labels) if label in runner.skills]
+    ds = DemoDataset(demos, domain=domain)
+    right = judged = tp = fp = fn = held_right = held_judged = n_frames = 0
+    for i in range(min(episodes, len(ds))):
+        ep = ds.episode(i)
+        images = ep.images[OVERVIEW_CAMERA[domain]]
+        for f, (target, weight) in list(scene_targets(ep, labels).items())[::every]:
+            with torch.no_grad():
+                p = runner.model.scene_logits(runner.model.see(image_tensor(images[f], runner.cfg.image_size)))
+            p = p[0].sigmoid().numpy()
+            seen = [j for j in mine if weight[j] > 0]
+            pred, true = p[seen] > 0.5, target[seen] > 0.5
+            right, judged = right + int((pred == true).sum()), judged + len(seen)
+            tp, fp, fn = tp + int((pred & true).sum()), fp + int((pred & ~true).sum()), fn + int((~pred & true).sum())
+            n_frames += 1
+            if weight.min() == 0:  # a pick under way: whether it is held yet is not known
+                continue
+            held_true = int(target[k:].argmax()) if target[k:].max() > 0.5 else None
+            held_pred = int(p[k:].argmax()) if p[k:].max() > 0.5 else None
+            held_right, held_judged = held_right + (held_true == held_pred), held_judged + 1
+    return {"frames": n_frames, "still_to_pick_accuracy": right / max(judged, 1),
+            "still_to_pick_f1": 2 * tp / max(2 * tp + fp + fn, 1), "held_accuracy": held_right / max(held_judged, 1)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint")
@@ -115,15 +148,20 @@ def main(argv=None) -> int:
     ap.add_argument("--demos", required=True, help="held-out demo episodes (seeds 1000+)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--no-affordances", action="store_true",
+                    help="let the command decoder emit any skill, whatever the grounding head sees")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
     for domain in args.domains.split(","):
-        policy = make_policy(args.method, args.checkpoint, domain)
+        policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances)
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():
             print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}", file=sys.stderr)
+        if getattr(getattr(policy, "model", None), "scene_head", None) is not None:
+            report[domain]["grounding"] = evaluate_grounding(policy, args.demos, domain, args.episodes)
+            print(f"{domain:14s} grounding    {report[domain]['grounding']}", file=sys.stderr)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(report, indent=2))
     return 0

@@ -78,6 +78,7 @@ class HiVLM(nn.Module):
       ctx_mask    (B, C) bool                       real (not padding)
       suffix      (B, L) long                       answer token indices into cfg.vocab (training)
       suffix_mask (B, L) bool
+      scene, scene_weight (B, 2K) float             optional grounding targets (see HiVLMConfig.scene_labels)
     """
 
     def __init__(self, cfg: HiVLMConfig, word_vectors: torch.Tensor | None = None):
@@ -101,14 +102,18 @@ class HiVLM(nn.Module):
         self.word_out = nn.Linear(d, cfg.text_dim)
         self.out_bias = nn.Parameter(torch.zeros(v))
         self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
+        self.scene_head = nn.Linear(d, 2 * len(cfg.scene_labels)) if cfg.scene_labels else None
 
     # -- pieces --------------------------------------------------------------------------------
-    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> tokens (B, P, D), mask (B, P) bool."""
-        images = batch["images"]
+    def see(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) -> the prefix's image tokens (B, G*G, D)."""
         if self.training and self.cfg.augment_shift:  # the layouts are few: keep it from memorizing pixels
             images = random_shift(images[:, None], self.cfg.augment_shift)[:, 0]
-        img = self.image_encoder(images) + self.segment[0]
+        return self.image_encoder(images) + self.segment[0]
+
+    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> tokens (B, P, D), mask (B, P) bool."""
+        img = self.see(batch["images"])
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
                + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
@@ -123,6 +128,11 @@ class HiVLM(nn.Module):
     def logits(self, h: torch.Tensor) -> torch.Tensor:
         """(B, L, D) -> (B, L, V) over the sub-vocabulary."""
         return self.word_out(self.norm(h)) @ self.word_vectors.T + self.out_bias
+
+    def scene_logits(self, image_tokens: torch.Tensor) -> torch.Tensor:
+        """(B, G*G, D) image tokens -> (B, 2K): [still to pick | in the gripper] per scene label; an
+        object is there if some token sees it (max over tokens)."""
+        return self.scene_head(image_tokens).amax(dim=1)
 
     # -- training ------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -144,19 +154,32 @@ class HiVLM(nn.Module):
         target, valid = answer[:, 1:], amask[:, 1:]
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
         loss = (loss * valid.reshape(-1).float()).sum() / valid.sum().clamp_min(1)
-        return loss, {"loss": float(loss.detach())}
+        info = {"loss": float(loss.detach())}
+        if self.scene_head is not None and "scene" in batch:
+            weight = batch["scene_weight"]
+            scene = F.binary_cross_entropy_with_logits(self.scene_logits(prefix[:, :self.cfg.image_grid ** 2]),
+                                                       batch["scene"], weight=weight, reduction="sum")
+            scene = scene / weight.sum().clamp_min(1)
+            info["next_token_loss"], info["scene_loss"] = info["loss"], float(scene.detach())
+            loss = loss + self.cfg.scene_loss_weight * scene
+            info["loss"] = float(loss.detach())
+        return loss, info
 
     # -- inference -----------------------------------------------------------------------------
     @torch.no_grad()
-    def prefill(self, batch: dict) -> tuple[list, torch.Tensor]:
-        """Run the prefix once: (per-layer KV cache, prefix mask (B, P))."""
+    def prefill(self, batch: dict, with_scene: bool = False):
+        """Run the prefix once: (per-layer KV cache, prefix mask (B, P)), and with ``with_scene`` the
+        grounding head's probabilities (B, 2K) (None without a head)."""
         x, pmask = self.embed_prefix(batch)
+        scene = None
+        if with_scene and self.scene_head is not None:
+            scene = self.scene_logits(x[:, :self.cfg.image_grid ** 2]).sigmoid()
         mask = pmask[:, None, None, :].expand(-1, 1, x.shape[1], -1)
         cache = []
         for layer in self.layers:
             x, kv = layer(x, mask)
             cache.append(kv)
-        return cache, pmask
+        return (cache, pmask, scene) if with_scene else (cache, pmask)
 
     @torch.no_grad()
     def step(self, token: torch.Tensor, position: int, cache: list, mask: torch.Tensor) -> tuple[torch.Tensor, list, torch.Tensor]:

@@ -1,12 +1,16 @@
 """Running the high level: overview image + conversation -> (command, utterance).
 
 The command is decoded greedily inside a trie of the domain's skill labels, so it is always one the low
-level was trained on; the utterance is free text over the model's vocabulary. Shared by the ROS node,
+level was trained on; the utterance is free text over the model's vocabulary. With a grounding head
+(HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the model itself sees
+it: picks of objects still there when the gripper is empty, puts of the object it holds, the rest
+always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared by the ROS node,
 the evaluation and the benchmark, so all three run exactly the same inference.
 """
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 
@@ -66,8 +70,38 @@ class SkillTrie:
             raise ValueError("none of the skill labels can be written with this model's vocabulary")
 
 
+def put_object(label: str) -> str | None:
+    """The object a put command moves ("put the roast beef on the bread" -> "roast beef")."""
+    m = re.match(r"put the (.+?) (?:in|on) ", label)
+    return m.group(1) if m else None
+
+
+def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, keep: str | None = None,
+                      threshold: float = 0.5) -> list[str]:
+    """The skills the grounding head's ``scene`` (2K,) probabilities [still to pick | held] allow:
+    with nothing held, the picks of objects still there; holding something, the puts of that object;
+    every other skill; and ``keep`` (the command under way, which its own pick hides) whatever it says."""
+    k = len(scene_labels)
+    available = {label for i, label in enumerate(scene_labels) if scene[i] > threshold}
+    held_i = int(scene[k:].argmax())
+    held = scene_labels[held_i] if scene[k + held_i] > threshold else None
+    out = []
+    for label in skills:
+        if label in scene_labels:
+            ok = held is None and label in available
+        elif put_object(label) is not None:
+            ok = held is not None and held.endswith(" " + put_object(label))
+        else:
+            ok = True
+        if ok or label == keep:
+            out.append(label)
+    return out
+
+
 class HighLevelRunner:
-    def __init__(self, checkpoint, domain: str, threads: int = 1):
+    """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one)."""
+
+    def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -76,8 +110,11 @@ class HighLevelRunner:
         skills = self.meta.get("skills", {}).get(domain)
         if not skills:
             raise ValueError(f"the high-level checkpoint knows no skills of domain {domain!r}")
+        self.skills = skills
         self.index = {tok: i for i, tok in enumerate(self.cfg.vocab)}
         self.trie = SkillTrie(skills, self.index)
+        self.affordances = affordances and self.model.scene_head is not None
+        self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
 
@@ -89,11 +126,12 @@ class HighLevelRunner:
         batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
                  "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
                  "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
-        cache, mask = self.model.prefill(batch)
+        cache, mask, scene = self.model.prefill(batch, with_scene=True)
         t_prefill = time.perf_counter() - t0
+        trie = self._afforded_trie(scene[0], turns) if self.affordances else self.trie
         sep = self.index[SEP]
         token, pos = torch.tensor([self.index[CLS]]), 0
-        node, cmd = self.trie.root, []
+        node, cmd = trie.root, []
         while True:  # the command: only continuations that stay inside the skill trie
             logits, cache, mask = self.model.step(token, pos, cache, mask)
             pos += 1
@@ -105,8 +143,9 @@ class HighLevelRunner:
             cmd.append(choice)
             token = torch.tensor([choice])
         t_cmd = time.perf_counter() - t0
+        command = trie.labels[tuple(cmd)]
         if on_command is not None:
-            on_command(self.trie.labels[tuple(cmd)])
+            on_command(command)
         utt = []
         token = torch.tensor([sep])
         for _ in range(self.cfg.max_utterance_tokens):
@@ -120,5 +159,16 @@ class HighLevelRunner:
         utterance = tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in utt]))
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
-        return Decision(self.trie.labels[tuple(cmd)], utterance, t_prefill, t_cmd, time.perf_counter() - t0,
-                        len(cmd) + 1, len(utt) + 1)
+        return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, len(cmd) + 1, len(utt) + 1)
+
+    def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
+        issued = [text for who, text in turns if who == "command"]
+        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, keep=issued[-1] if issued else None))
+        if labels not in self._tries:
+            if len(self._tries) > 256:
+                self._tries.clear()
+            try:
+                self._tries[labels] = SkillTrie(list(labels), self.index)
+            except ValueError:  # nothing writable is afforded: every skill
+                self._tries[labels] = self.trie
+        return self._tries[labels]

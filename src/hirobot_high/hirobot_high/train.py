@@ -13,16 +13,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import sys
 
 import torch
 
-from hirobot_common.checkpoint import save_checkpoint
+from hirobot_common.checkpoint import save_checkpoint, warm_start
 from hirobot_common.training import distributed_setup, train
 from hirobot_sim.scene import DOMAINS
 
 from .configuration_hi_vlm import HiVLMConfig
-from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder
+from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, scene_labels
 from .modeling_hi_vlm import HiVLM
 from .pgen import CLARIFY, Generator
 
@@ -39,6 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
     ap.add_argument("--log-every", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -50,9 +52,11 @@ def main(argv=None) -> int:
     overrides = json.loads(args.config)
     size = overrides.get("image_size", HiVLMConfig.image_size)
     domains = args.domains.split(",")
-    examples, frames, n_episodes = demo_conversations(args.demos, domains, size, Generator(seed=args.seed),
-                                                      synthetic=not args.no_synthetic,
-                                                      episodes_per_domain=args.episodes, seed=args.seed)
+    labels = overrides.pop("scene_labels", None)
+    labels = scene_labels(domains) if labels is None else labels  # --config '{"scene_labels": []}': no head
+    examples, frames, scenes, n_episodes = demo_conversations(
+        args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
+        episodes_per_domain=args.episodes, seed=args.seed, labels=labels)
     if not examples:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2
@@ -60,10 +64,17 @@ def main(argv=None) -> int:
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
     texts += [s for labels in skills.values() for s in labels]
     vocab = build_vocab(texts)
-    cfg = HiVLMConfig(vocab=vocab, **overrides)
+    cfg = HiVLMConfig(vocab=vocab, scene_labels=labels, **overrides)
     word_vectors = encoder().word.weight[torch.tensor(vocab)].detach()
     model = HiVLM(cfg, word_vectors)
-    data = Conversations(examples, frames, cfg)
+    if args.init and not (pathlib.Path(args.out) / "train_state.pt").is_file():
+        init_vocab = json.loads((pathlib.Path(args.init) / "config.json").read_text())["config"]["vocab"]
+        if list(init_vocab) != list(vocab):
+            raise SystemExit(f"--init {args.init}: its answer vocabulary differs from this data's "
+                             f"({len(init_vocab)} vs {len(vocab)} tokens): train on the same demos and --seed")
+        new = warm_start(model, args.init)
+        print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
+    data = Conversations(examples, frames, cfg, scenes)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
         print(f"{n_episodes} episodes, {len(examples)} conversations, vocabulary {len(vocab)}, "

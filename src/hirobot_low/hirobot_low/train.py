@@ -18,6 +18,7 @@ import sys
 
 import torch
 
+from hirobot_common.checkpoint import warm_start
 from hirobot_common.training import distributed_setup, train
 
 from hirobot_sim.scene import ARM_JOINTS, DOMAINS, FIXED_CAMERAS, sample_layout
@@ -86,12 +87,8 @@ def main(argv=None) -> int:
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():
-        from safetensors.torch import load_file
-
-        missing, unexpected = model.load_state_dict(load_file(pathlib.Path(args.init) / "model.safetensors"), strict=False)
-        if unexpected:
-            raise SystemExit(f"--init {args.init}: weights this model has no place for: {unexpected}")
-        print(f"initialized from {args.init}; new: {missing or 'nothing'}", file=sys.stderr)
+        new = warm_start(model, args.init)
+        print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
         print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "

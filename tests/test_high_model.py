@@ -152,6 +152,7 @@ def test_scene_targets_follow_the_skill_history_of_a_demo():
                  images={}, image_steps=steps, state=np.zeros((500, 7)), action=np.zeros((500, 7)),
                  labels=[""] * 500, segments=segments)
     labels = scene_labels(["table_bussing", "grocery"])
+    mine = set(scene_labels(["table_bussing"]))
     k = len(labels)
     targets = scene_targets(ep, labels)
     assert set(targets) == set(range(len(steps)))
@@ -159,7 +160,7 @@ def test_scene_targets_follow_the_skill_history_of_a_demo():
     def at(step):
         target, weight = targets[int(step // 5)]
         return ({labels[i] for i in range(k) if target[i]}, {labels[i] for i in range(k) if target[k + i]},
-                {labels[i] for i in range(k) if weight[i] == 0})
+                {labels[i] for i in range(k) if weight[i] == 0 and labels[i] in mine})
 
     everything = {pick_label(layout, o.id) for o in layout.objects}
     assert at(50) == (everything, set(), {pick_a})        # its own pick under way: unknown
@@ -168,7 +169,8 @@ def test_scene_targets_follow_the_skill_history_of_a_demo():
     assert at(300)[1] == {pick_a}
     assert at(400) == (everything - {pick_a}, set(), {pick_b})   # put away
     assert at(460) == (everything - {pick_a, pick_b}, {pick_b}, set())
-    assert "pick up the KitKat" in labels and not targets[0][0][labels.index("pick up the KitKat")]
+    kitkat = labels.index("pick up the KitKat")  # another domain's: not this scene's business
+    assert not targets[0][0][kitkat] and targets[0][1][kitkat] == targets[0][1][k + kitkat] == 0
 
 
 def test_scene_head_learns_which_object_the_image_shows():
@@ -236,8 +238,8 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     cfg = HiVLMConfig(vocab=vocab, scene_labels=("pick up the red bowl", "pick up the blue plate"), **SMALL)
     model = HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach())
     with torch.no_grad():
-        model.scene_head.weight.zero_()
-        model.scene_head.bias.copy_(torch.tensor([-9.0, 9.0, -9.0, -9.0]))   # no bowl, a plate, nothing held
+        model.scene_head[-1].weight.zero_()
+        model.scene_head[-1].bias.copy_(torch.tensor([-9.0, 9.0, -9.0, -9.0]))   # no bowl, a plate, nothing held
         for word in ("pick", "up", "the", "red", "bowl"):  # and it wants the red bowl
             model.out_bias[model.vocab_ids.tolist().index(encoder().tokenizer.token_to_id(word))] = 50.0
     save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})

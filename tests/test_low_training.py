@@ -130,3 +130,24 @@ def test_checkpoint_reloads_bit_exactly_and_broken_ones_fail_clearly(tmp_path):
     save_checkpoint(model, tmp_path / "nan")
     with pytest.raises(CheckpointError, match="NaN"):
         load_policy(tmp_path / "nan")
+
+
+def test_recovery_episodes_start_where_the_policy_left_the_robot(tmp_path):
+    import numpy as np
+
+    from hirobot_common.bag import BagReader
+    from hirobot_low.policy import LowLevelRunner
+    from hirobot_low.recovery import policy_prelude
+    from hirobot_sim.episodes import DemoDataset, record_episode
+
+    runner = LowLevelRunner(os.path.join(os.path.dirname(__file__), "..", "checkpoints", "low_table_bussing"))
+    summary = record_episode("table_bussing", 5, tmp_path / "plain")
+    recovered = record_episode("table_bussing", 5, tmp_path / "recovery",
+                               prelude=policy_prelude(runner, np.random.default_rng(0), pick_share=1.0))
+    note = json.loads(BagReader(tmp_path / "recovery" / "table_bussing_00005").custom_data()["prelude"])
+    assert note["command"].startswith("pick up") and 0.3 <= note["policy_seconds"] <= 2.5
+    plain, ep = DemoDataset(tmp_path / "plain").episode(0), DemoDataset(tmp_path / "recovery", successful_only=False).episode(0)
+    # the recording starts at the state the policy left, on the command it was given, and is shorter
+    assert ep.segments[0]["label"] == note["command"] and ep.labels[0] == note["command"]
+    assert not np.allclose(ep.state[0], plain.state[0], atol=1e-3)
+    assert recovered["steps"] < summary["steps"] or note["plan_step"] == 0

@@ -52,7 +52,7 @@ class HiVLMConfig:
     max_command_tokens: int = 16
     max_utterance_tokens: int = 32
     scene_labels: tuple = ()
-    scene_loss_weight: float = 0.5
+    scene_loss_weight: float = 1.0
     d_model: int = 256
     n_heads: int = 4
     layers: int = 3

@@ -83,13 +83,19 @@ def domain_skills(domain: str, seeds=range(200)) -> list[str]:
 
 def scene_labels(domains) -> list[str]:
     """The grounding head's labels: every pick command of the domains."""
-    return sorted({s for d in domains for s in domain_skills(d) if s.startswith("pick up")})
+    return sorted({s for d in domains for s in _pick_labels(d)})
+
+
+@functools.lru_cache(maxsize=None)
+def _pick_labels(domain: str) -> frozenset:
+    return frozenset(s for s in domain_skills(domain) if s.startswith("pick up"))
 
 
 def scene_targets(ep: Episode, labels: list[str]) -> dict:
     """{frame index: (target (2K,), weight (2K,)) float32} for every camera frame of a demo: per label,
     whether such an object is still to be picked, then whether it is in the gripper, from the skill
-    history. While its own pick is under way the object's two entries are unknown (weight 0)."""
+    history. While its own pick is under way the object's two entries are unknown (weight 0); so are
+    other domains' labels (trivially absent: they would drown the loss of the ones that matter)."""
     import bisect
 
     from hirobot_sim.expert import pick_label
@@ -116,10 +122,12 @@ def scene_targets(ep: Episode, labels: list[str]) -> dict:
             held[:] = 0
         timeline.append((seg["end"], remaining.copy(), held.copy(), None))
     starts = [t[0] for t in timeline]
+    other = [i for i, label in enumerate(labels) if label not in _pick_labels(ep.domain)]
     out = {}
     for f, step in enumerate(ep.image_steps):
         _, rem, hold, picking = timeline[bisect.bisect_right(starts, int(step)) - 1]
         weight = np.ones(2 * k, np.float32)
+        weight[other] = weight[[k + i for i in other]] = 0
         if picking is not None:
             weight[[picking, k + picking]] = 0
         out[f] = (np.concatenate([rem > 0, hold > 0]).astype(np.float32), weight)

@@ -18,6 +18,8 @@ utterance is decoded, and its decoding is constrained to the skill vocabulary (a
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -102,7 +104,8 @@ class HiVLM(nn.Module):
         self.word_out = nn.Linear(d, cfg.text_dim)
         self.out_bias = nn.Parameter(torch.zeros(v))
         self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
-        self.scene_head = nn.Linear(d, 2 * len(cfg.scene_labels)) if cfg.scene_labels else None
+        self.scene_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 2 * len(cfg.scene_labels))) \
+            if cfg.scene_labels else None
 
     # -- pieces --------------------------------------------------------------------------------
     def see(self, images: torch.Tensor) -> torch.Tensor:
@@ -131,8 +134,10 @@ class HiVLM(nn.Module):
 
     def scene_logits(self, image_tokens: torch.Tensor) -> torch.Tensor:
         """(B, G*G, D) image tokens -> (B, 2K): [still to pick | in the gripper] per scene label; an
-        object is there if some token sees it (max over tokens)."""
-        return self.scene_head(image_tokens).amax(dim=1)
+        object is there if some token sees it (a soft max over tokens: log-sum-exp, which passes
+        gradient to every token, minus log G*G, so one confident token alone says "there")."""
+        logits = self.scene_head(image_tokens)
+        return torch.logsumexp(logits, dim=1) - math.log(logits.shape[1])
 
     # -- training ------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:

@@ -1,6 +1,7 @@
 """Train the low-level policy on demonstration episodes. Resumable, DDP-ready.
 
   python -m hirobot_low.train --domain table_bussing --demos demos --out checkpoints/low_table_bussing
+  python -m hirobot_low.train ... --demos demos demos_recovery --init checkpoints/low_table_bussing   (DAgger round)
   torchrun --nproc-per-node 2 -m hirobot_low.train ...        (gloo on CPU, nccl on GPUs)
 
 Recipe (the paper's): AdamW betas (0.9, 0.95), no weight decay, gradient clipping at 1, EMA 0.999, LR
@@ -47,7 +48,8 @@ def embed_labels(labels) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", required=True, choices=DOMAINS)
-    ap.add_argument("--demos", required=True, help="folder of episode bags (hirobot demos generate)")
+    ap.add_argument("--demos", required=True, nargs="+",
+                    help="folder(s) of episode bags (hirobot demos generate; hirobot_low.recovery)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--batch-size", type=int, default=64, help="per process")
@@ -68,12 +70,13 @@ def main(argv=None) -> int:
 
     from hirobot_sim.episodes import DemoDataset
 
-    demos = DemoDataset(args.demos, domain=args.domain)
-    n = min(len(demos), args.episodes) if args.episodes else len(demos)
+    sets = [DemoDataset(d, domain=args.domain) for d in args.demos]
+    episodes = [(ds, i) for ds in sets for i in range(len(ds))]
+    n = min(len(episodes), args.episodes) if args.episodes else len(episodes)
     if n == 0:
-        print(f"no successful {args.domain} episodes in {args.demos}", file=sys.stderr)
+        print(f"no successful {args.domain} episodes in {', '.join(args.demos)}", file=sys.stderr)
         return 2
-    first = demos.episode(0)
+    first = episodes[0][0].episode(episodes[0][1])
     overrides = json.loads(args.config)
     layout = sample_layout(args.domain, 0)
     cameras = overrides.pop("cameras", default_cameras(args.domain))
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
                 "relative_action_dims": [a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
     del first
-    data = ChunkSamples((demos.episode(i) for i in range(n)), cfg, embed_labels)  # one full episode in memory at a time
+    data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels)  # one full episode in memory at a time
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():

@@ -37,8 +37,12 @@ def episode_name(domain: str, seed: int) -> str:
 
 
 def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str | None = None,
-                   compression: str = "zstd", primitive_prob: float = 0.15) -> dict:
-    """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary."""
+                   compression: str = "zstd", primitive_prob: float = 0.15, prelude=None) -> dict:
+    """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary.
+
+    ``prelude(world, spec) -> (plan step, cutting-board stack, note)`` runs first, unrecorded (e.g. a
+    policy acting for a while, for DAgger-style recovery demos); the expert records from the state it
+    leaves, resuming the plan at that step, and ``note`` goes into the metadata as ``prelude``."""
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Image, JointState
 
@@ -50,6 +54,7 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
     names = tasks_for(world.layout)
     task = task or names[seed % len(names)]
     spec = make_task(world.layout, task)
+    start, stack, note = prelude(world, spec) if prelude is not None else (0, [], "")
     path = pathlib.Path(out_dir) / episode_name(domain, seed)
     tmp = path.with_name(path.name + ".partial")
     writer = BagWriter(tmp, compression=compression, overwrite=True, file_name=f"{path.name}_0.mcap",
@@ -102,7 +107,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
         state["step"] += 1
 
     try:
-        expert = run_task(world, spec, rng=np.random.default_rng(seed), on_step=on_step, primitive_prob=primitive_prob)
+        expert = run_task(world, spec, rng=np.random.default_rng(seed), on_step=on_step, primitive_prob=primitive_prob,
+                          start=start, stack=stack)
         result = score_world(spec, world)
         segments = [{"label": s.label, "start": s.start, "end": s.end} for s in expert.segments]
         summary = {"domain": domain, "seed": seed, "task": task, "success": result.success,
@@ -111,6 +117,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
         writer.custom_data.update({"domain": domain, "seed": str(seed), "task": json.dumps(spec.to_dict()),
                                    "segments": json.dumps(segments), "success": str(result.success).lower(),
                                    "progress": f"{result.progress:.4f}", "steps": str(expert.steps)})
+        if note:
+            writer.custom_data["prelude"] = note
     finally:
         writer.close()
         world.close()

@@ -37,7 +37,7 @@ def test_cached_decoding_matches_the_full_blockwise_masked_forward_pass():
     model, cfg = make_model()
     model.eval()
     batch = collate([sample(cfg, [["user", "clean the table"]], SKILLS[0], UTTERANCES[0])])
-    prefix, pmask = model.embed_prefix(batch)
+    prefix, pmask, _ = model.embed_prefix(batch)
     # full pass: logits of every answer position
     answer = batch["suffix"]
     x = torch.cat([prefix, model.embed_answer(answer[:, :-1])], dim=1)
@@ -199,8 +199,7 @@ def test_scene_head_learns_which_object_the_image_shows():
     test = scene_batch(64)
     model.eval()
     with torch.no_grad():
-        prefix, _ = model.embed_prefix(test)
-        before = ((model.scene_logits(prefix[:, :4]) > 0).float() == test["scene"])[:, :2].float().mean()
+        before = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"])[:, :2].float().mean()
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
     for _ in range(150):
@@ -211,8 +210,7 @@ def test_scene_head_learns_which_object_the_image_shows():
     assert {"scene_loss", "next_token_loss"} <= set(info)
     model.eval()
     with torch.no_grad():
-        prefix, _ = model.embed_prefix(test)
-        after = ((model.scene_logits(prefix[:, :4]) > 0).float() == test["scene"])[:, :2].float().mean()
+        after = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"])[:, :2].float().mean()
     assert after > 0.9 and after > before + 0.2, (before, after)
 
 

@@ -125,7 +125,7 @@ def evaluate_grounding(runner, demos, domain: str, episodes: int = 20, every: in
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for f, (target, weight) in list(scene_targets(ep, labels).items())[::every]:
             with torch.no_grad():
-                p = runner.model.scene_logits(runner.model.see(image_tensor(images[f], runner.cfg.image_size)))
+                p = runner.model.scene_logits(runner.model.see(image_tensor(images[f], runner.cfg.image_size))[1])
             p = p[0].sigmoid().numpy()
             seen = [j for j in mine if weight[j] > 0]
             pred, true = p[seen] > 0.5, target[seen] > 0.5

@@ -42,6 +42,7 @@ class HighLevelNode(Node):
         self.declare_parameter("period", 1.0)
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 1.0)
+        self.declare_parameter("affordances", True)   # commands only for what the grounding head sees
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -56,7 +57,8 @@ class HighLevelNode(Node):
             checkpoint = pathlib.Path(p("checkpoint").value)
             if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
                 checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint
-            self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value))
+            self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value),
+                                          affordances=bool(p("affordances").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -3,13 +3,10 @@
 The default, PocketSphinxEngine, runs CMU PocketSphinx with the en-us acoustic model its package
 ships (offline) over the phrases the robot expects: the interaction phrasings of p_gen filled in
 with the current scene's object names (that is the bias toward the scene's vocabulary). It decodes
-twice: with a whole-phrase grammar (one expected phrase, or a path that ends inside one when nothing
-fits) and with a bigram language model of the same phrases, which can also say something else. The
-answer is whichever of the two is a complete expected phrase; when both are and they differ, the one
-the audio fits better by forced alignment (the grammar search prunes in noise: "oh and the white
-bowl" for "don't touch the white bowl"). Confidence: 0 when neither is a complete phrase (off-topic
-talk and noise end there: the node publishes nothing), else 0.5 plus half the two decodes' word
-agreement.
+twice: with a whole-phrase grammar (the answer: one expected phrase, or a path that ends inside one
+when nothing fits) and with a bigram language model of the same phrases, which can also say something
+else. Confidence: 0 when no complete phrase fits (off-topic talk and noise end there: the node
+publishes nothing), else 0.5 plus half the two decodes' word agreement.
 """
 
 from __future__ import annotations
@@ -111,7 +108,6 @@ class PocketSphinxEngine:
                                            + " | ".join(f"( {s} )" for s in self.spoken) + ";\n")
         self.grammar = Decoder(jsgf=str(work / "phrases.jsgf"), dict=_dictionary(), samprate=RATE, loglevel="FATAL")
         self.free = Decoder(lm=str(work / "phrases.arpa"), dict=_dictionary(), samprate=RATE, loglevel="FATAL")
-        self.aligner = Decoder(jsgf=str(work / "phrases.jsgf"), dict=_dictionary(), samprate=RATE, loglevel="FATAL")
         self.rng = np.random.default_rng(0)
 
     def _decode(self, decoder, audio: np.ndarray) -> str:
@@ -126,24 +122,14 @@ class PocketSphinxEngine:
         hyp = decoder.hyp()
         return hyp.hypstr if hyp else ""
 
-    def _fit(self, text: str, audio: np.ndarray) -> float:
-        """Log-likelihood of the best alignment of ``text`` to the audio."""
-        self.aligner.set_align_text(text)
-        self._decode(self.aligner, audio)
-        hyp = self.aligner.hyp()
-        return hyp.score if hyp else -math.inf
-
     def transcribe(self, audio: np.ndarray) -> tuple[str, float]:
-        """(text, confidence in [0, 1]) of 16 kHz int16 audio; (partial text, 0) when no expected
-        phrase was recognized."""
+        """(text, confidence in [0, 1]) of 16 kHz int16 audio; ("", 0) when nothing was recognized."""
         forced = self._decode(self.grammar, audio)
-        free = self._decode(self.free, audio)
-        complete = [c for c in dict.fromkeys((forced, free)) if c in self.spoken]
-        if not complete:  # no whole phrase fits (the search ended inside one): not for us
+        if forced not in self.spoken:  # no complete phrase fits (the search ended inside one): not for us
             return forced, 0.0
-        best = max(complete, key=lambda c: self._fit(c, audio)) if len(complete) > 1 else complete[0]
+        free = self._decode(self.free, audio)
         agreement = difflib.SequenceMatcher(a=forced.split(), b=free.split()).ratio()
-        return self.spoken[best], 0.5 + 0.5 * agreement
+        return self.spoken[forced], 0.5 + 0.5 * agreement
 
 
 ENGINES = {"pocketsphinx": PocketSphinxEngine}

@@ -229,6 +229,9 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     # a slice of bread in the gripper: only its puts
     held = torch.tensor([0.9, 0.9, 0.9, 0.0, 0.0, 0.8])
     assert affordable_skills(skills, labels, held) == ["put the bread on top", "go back to home position"]
+    # another domain's labels are never trained on this scene: whatever they say does not count
+    assert affordable_skills(skills[1:], labels, torch.tensor([0.1, 0.9, 0.2, 0.99, 0.0, 0.1])) == \
+        ["pick up the blue plate", "go back to home position"]
 
     # wired into decoding: a head that sees no red bowl never lets the model ask for it
     torch.manual_seed(1)
@@ -242,8 +245,8 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
             model.out_bias[model.vocab_ids.tolist().index(encoder().tokenizer.token_to_id(word))] = 50.0
     save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
     image = np.zeros((64, 64, 3), np.uint8)
-    free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
-    grounded = HighLevelRunner(tmp_path / "ck", "table_bussing")
+    free = HighLevelRunner(tmp_path / "ck", "table_bussing")
+    grounded = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=True)
     for words in ["clean the table", "get the bowl", "stop"]:
         assert free.decide(image, [["user", words]]).command == "pick up the red bowl"
         assert grounded.decide(image, [["user", words]]).command in ("pick up the blue plate", "go back to home position")

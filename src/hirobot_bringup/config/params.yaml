@@ -23,7 +23,7 @@ high_level:
     period: 1.0               # seconds between periodic re-plans (user messages re-plan at once)
     threads: 1
     max_image_age: 1.0
-    affordances: true         # decode only commands the grounding head sees as possible (checkpoints with one)
+    affordances: false        # true: decode only commands the grounding head sees as possible (checkpoints with one)
 
 text_to_speech:
   ros__parameters:

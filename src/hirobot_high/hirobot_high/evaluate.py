@@ -30,7 +30,7 @@ from .pgen import Generator
 HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "handwritten_interactions.jsonl"
 
 
-def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True):
+def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = False):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
@@ -134,8 +134,8 @@ def evaluate_grounding(runner, demos, domain: str, episodes: int = 20, every: in
             n_frames += 1
             if weight.min() == 0:  # a pick under way: whether it is held yet is not known
                 continue
-            held_true = int(target[k:].argmax()) if target[k:].max() > 0.5 else None
-            held_pred = int(p[k:].argmax()) if p[k:].max() > 0.5 else None
+            held_true = max(mine, key=lambda j: target[k + j]) if target[[k + j for j in mine]].max() > 0.5 else None
+            held_pred = max(mine, key=lambda j: p[k + j]) if p[[k + j for j in mine]].max() > 0.5 else None
             held_right, held_judged = held_right + (held_true == held_pred), held_judged + 1
     return {"frames": n_frames, "still_to_pick_accuracy": right / max(judged, 1),
             "still_to_pick_f1": 2 * tp / max(2 * tp + fp + fn, 1), "held_accuracy": held_right / max(held_judged, 1)}
@@ -148,13 +148,13 @@ def main(argv=None) -> int:
     ap.add_argument("--demos", required=True, help="held-out demo episodes (seeds 1000+)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--no-affordances", action="store_true",
-                    help="let the command decoder emit any skill, whatever the grounding head sees")
+    ap.add_argument("--affordances", action="store_true",
+                    help="decode only the skills the grounding head sees as possible (checkpoints with one)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
     for domain in args.domains.split(","):
-        policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances)
+        policy = make_policy(args.method, args.checkpoint, domain, affordances=args.affordances)
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():

@@ -42,7 +42,7 @@ class HighLevelNode(Node):
         self.declare_parameter("period", 1.0)
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 1.0)
-        self.declare_parameter("affordances", True)   # commands only for what the grounding head sees
+        self.declare_parameter("affordances", False)  # commands only for what the grounding head sees
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:

@@ -1,11 +1,12 @@
 """Running the high level: overview image + conversation -> (command, utterance).
 
 The command is decoded greedily inside a trie of the domain's skill labels, so it is always one the low
-level was trained on; the utterance is free text over the model's vocabulary. With a grounding head
-(HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the model itself sees
-it: picks of objects still there when the gripper is empty, puts of the object it holds, the rest
-always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared by the ROS node,
-the evaluation and the benchmark, so all three run exactly the same inference.
+level was trained on; the utterance is free text over the model's vocabulary. With ``affordances`` and
+a grounding head (HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the
+model itself sees it: picks of objects still there when the gripper is empty, puts of the object it
+holds, the rest always (SayCan's affordance idea, from the VLM's own head instead of a value
+function). Shared by the ROS node, the evaluation and the benchmark, so all three run exactly the
+same inference.
 """
 
 from __future__ import annotations
@@ -82,9 +83,10 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, keep
     with nothing held, the picks of objects still there; holding something, the puts of that object;
     every other skill; and ``keep`` (the command under way, which its own pick hides) whatever it says."""
     k = len(scene_labels)
-    available = {label for i, label in enumerate(scene_labels) if scene[i] > threshold}
-    held_i = int(scene[k:].argmax())
-    held = scene_labels[held_i] if scene[k + held_i] > threshold else None
+    mine = [i for i, label in enumerate(scene_labels) if label in skills]  # other domains' entries are untrained
+    available = {scene_labels[i] for i in mine if scene[i] > threshold}
+    held_i = max(mine, key=lambda i: float(scene[k + i]), default=None)
+    held = scene_labels[held_i] if held_i is not None and scene[k + held_i] > threshold else None
     out = []
     for label in skills:
         if label in scene_labels:
@@ -99,9 +101,10 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, keep
 
 
 class HighLevelRunner:
-    """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one)."""
+    """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one;
+    off by default: a head that sees poorly removes right commands, see the README)."""
 
-    def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True):
+    def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = False):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)

@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
     ap.add_argument("--log-every", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--grounding", action="store_true",
+                    help="train the grounding head too (HiVLMConfig.scene_labels; see the README for what it measured)")
     ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -52,8 +54,7 @@ def main(argv=None) -> int:
     overrides = json.loads(args.config)
     size = overrides.get("image_size", HiVLMConfig.image_size)
     domains = args.domains.split(",")
-    labels = overrides.pop("scene_labels", None)
-    labels = scene_labels(domains) if labels is None else labels  # --config '{"scene_labels": []}': no head
+    labels = scene_labels(domains) if args.grounding else []
     examples, frames, scenes, n_episodes = demo_conversations(
         args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
         episodes_per_domain=args.episodes, seed=args.seed, labels=labels)

@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs=2, default=(0, 300), metavar=("FIRST", "END"),
                     help="layouts FIRST..END-1 (the training seeds)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--round", type=int, default=0, help="DAgger round: seeds which step and how long the policy acts")
     args = ap.parse_args(argv)
     runner = LowLevelRunner(args.checkpoint)
     out = pathlib.Path(args.out)
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
     for i, seed in enumerate(seeds):
         if (out / episode_name(args.domain, seed)).is_dir():  # resuming: this one is complete
             continue
-        rng = np.random.default_rng([seed, 7])
+        rng = np.random.default_rng([seed, 7] + ([args.round] if args.round else []))  # round 0: the first stream
         summary = record_episode(args.domain, seed, out, prelude=policy_prelude(runner, rng))
         ok, done = ok + summary["success"], done + 1
         rate = done / (time.monotonic() - t0)

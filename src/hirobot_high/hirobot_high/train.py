@@ -54,10 +54,10 @@ def main(argv=None) -> int:
     overrides = json.loads(args.config)
     size = overrides.get("image_size", HiVLMConfig.image_size)
     domains = args.domains.split(",")
-    labels = scene_labels(domains) if args.grounding else []
+    grounding = scene_labels(domains) if args.grounding else []
     examples, frames, scenes, n_episodes = demo_conversations(
         args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
-        episodes_per_domain=args.episodes, seed=args.seed, labels=labels)
+        episodes_per_domain=args.episodes, seed=args.seed, labels=grounding)
     if not examples:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
     texts += [s for labels in skills.values() for s in labels]
     vocab = build_vocab(texts)
-    cfg = HiVLMConfig(vocab=vocab, scene_labels=labels, **overrides)
+    cfg = HiVLMConfig(vocab=vocab, scene_labels=grounding, **overrides)
     word_vectors = encoder().word.weight[torch.tensor(vocab)].detach()
     model = HiVLM(cfg, word_vectors)
     if args.init and not (pathlib.Path(args.out) / "train_state.pt").is_file():

@@ -248,6 +248,10 @@ def listen(args) -> int:
         if args.best_effort:
             qos.reliability = ReliabilityPolicy.BEST_EFFORT
         node.create_subscription(cls, args.topic, on_raw, qos, raw=True)
+        # a publisher that is already up: wait until discovery has matched it, or its next message is lost
+        deadline = time.monotonic() + 20
+        while node.count_publishers(args.topic) < args.publishers and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
         print("READY", flush=True)
         try:
             rclpy.spin(node)
@@ -301,6 +305,7 @@ def main(argv=None) -> int:
     p.add_argument("--type", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--best-effort", action="store_true")
+    p.add_argument("--publishers", type=int, default=0, help="wait for this many publishers before READY")
     p.set_defaults(func=listen)
     args = parser.parse_args(argv)
     return args.func(args)

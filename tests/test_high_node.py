@@ -39,11 +39,12 @@ def start_graph(spawn, tmp_path):
                   "-p", "domain:=table_bussing"], "high")
     high.wait_for("high level ready", timeout=60)
     outs = {}
-    for name, topic, type_name in (("commands", "/hirobot/command", "hirobot_msgs/msg/Command"),
-                                   ("utterances", "/hirobot/utterance", "hirobot_msgs/msg/Utterance"),
-                                   ("heard", "/hirobot/interjection", "std_msgs/msg/String")):
+    for name, topic, type_name, publishers in (("commands", "/hirobot/command", "hirobot_msgs/msg/Command", 1),
+                                               ("utterances", "/hirobot/utterance", "hirobot_msgs/msg/Utterance", 1),
+                                               ("heard", "/hirobot/interjection", "std_msgs/msg/String", 0)):
         outs[name] = tmp_path / f"{name}.jsonl"
-        spawn(peer("listen", "--topic", topic, "--type", type_name, "--out", outs[name]), name).wait_for("READY")
+        spawn(peer("listen", "--topic", topic, "--type", type_name, "--out", outs[name], "--publishers", str(publishers)),
+              name).wait_for("READY")
     return high, outs
 
 

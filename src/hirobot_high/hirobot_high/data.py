@@ -104,9 +104,9 @@ def scene_targets(ep: Episode, labels: list[str]) -> dict:
     index = {label: i for i, label in enumerate(labels)}
     k = len(labels)
     remaining, held = np.zeros(k, np.float32), np.zeros(k, np.float32)
-    for o in layout.objects:
-        if pick_label(layout, o.id) in index:
-            remaining[index[pick_label(layout, o.id)]] += 1
+    for label in (pick_label(layout, o.id) for o in layout.objects):
+        if label in index:
+            remaining[index[label]] += 1
     # (from control step, objects still to pick, object held, label being picked)
     timeline = [(0, remaining.copy(), held.copy(), None)]
     segments = sorted(ep.segments, key=lambda seg: seg["start"])

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from hirobot_sim.episodes import episode_name, record_episode
-from hirobot_sim.expert import Expert, plan, run_step
+from hirobot_sim.expert import plan, run_task
 from hirobot_sim.world import CONTROL_HZ
 
 from .evaluate import REPLAN_EVERY
@@ -41,10 +41,8 @@ def policy_prelude(runner: LowLevelRunner, rng: np.random.Generator, pick_share:
         others = [i for i, s in enumerate(steps) if s[1] in ("place", "drive")]
         pool = picks if (rng.random() < pick_share or not others) else others
         k = int(rng.choice(pool))
-        expert, stack = Expert(world, rng, None, primitive_prob=0.0), []
-        for step in steps[:k]:
-            if not run_step(expert, step, spec, stack) and step[1] == "pick":
-                run_step(expert, step, spec, stack)
+        stack: list = []
+        run_task(world, spec, rng, primitive_prob=0.0, stop=k, stack=stack)
         seconds = float(rng.uniform(*POLICY_SECONDS))
         low, high = world.action_limits()
         left = int(seconds * CONTROL_HZ)

@@ -345,12 +345,13 @@ def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
 
 
 def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15,
-             start: int = 0, stack: list | None = None) -> Expert:
-    """Run the oracle plan from its step ``start`` to the end (from whatever state the world is in),
-    retrying a failed grasp once. ``stack``: what is on the cutting board already. Returns the expert."""
+             start: int = 0, stop: int | None = None, stack: list | None = None) -> Expert:
+    """Run the oracle plan's steps ``start``..``stop`` (default: to the end) from whatever state the
+    world is in, retrying a failed grasp once. ``stack``: what is on the cutting board (updated).
+    Returns the expert."""
     expert = Expert(world, rng, on_step, primitive_prob)
     stack = [] if stack is None else stack
-    for step in plan(world.layout, spec)[start:]:
+    for step in plan(world.layout, spec)[start:stop]:
         if not run_step(expert, step, spec, stack) and step[1] == "pick":
             run_step(expert, step, spec, stack)
     return expert

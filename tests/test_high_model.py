@@ -159,18 +159,16 @@ def test_scene_targets_follow_the_skill_history_of_a_demo():
 
     def at(step):
         target, weight = targets[int(step // 5)]
-        return ({labels[i] for i in range(k) if target[i]}, {labels[i] for i in range(k) if target[k + i]},
-                {labels[i] for i in range(k) if weight[i] == 0 and labels[i] in mine})
+        return {labels[i] for i in range(k) if target[i]}, {labels[i] for i in range(k) if weight[i] == 0 and labels[i] in mine}
 
     everything = {pick_label(layout, o.id) for o in layout.objects}
-    assert at(50) == (everything, set(), {pick_a})        # its own pick under way: unknown
-    assert at(150) == (everything, set(), {pick_a})       # the first grasp failed: still there
-    assert at(220) == (everything - {pick_a}, {pick_a}, set())   # held through the corrective motion
-    assert at(300)[1] == {pick_a}
-    assert at(400) == (everything - {pick_a}, set(), {pick_b})   # put away
-    assert at(460) == (everything - {pick_a, pick_b}, {pick_b}, set())
+    assert at(50) == (everything, {pick_a})        # its own pick under way: unknown
+    assert at(150) == (everything, {pick_a})       # the first grasp failed: still there
+    assert at(220) == (everything - {pick_a}, set())   # in the gripper through the corrective motion
+    assert at(400) == (everything - {pick_a}, {pick_b})   # put away
+    assert at(460) == (everything - {pick_a, pick_b}, set())
     kitkat = labels.index("pick up the KitKat")  # another domain's: not this scene's business
-    assert not targets[0][0][kitkat] and targets[0][1][kitkat] == targets[0][1][k + kitkat] == 0
+    assert not targets[0][0][kitkat] and targets[0][1][kitkat] == 0
 
 
 def test_scene_head_learns_which_object_the_image_shows():
@@ -191,15 +189,15 @@ def test_scene_head_learns_which_object_the_image_shows():
                     y, x = rng.integers(0, 24, 2)
                     img[:, y:y + 8, x:x + 8] = torch.tensor(color)[:, None, None]
             item["images"] = img
-            item["scene"] = torch.tensor([*present, 0, 0], dtype=torch.float32)
-            item["scene_weight"] = torch.ones(4)
+            item["scene"] = torch.tensor(present, dtype=torch.float32)
+            item["scene_weight"] = torch.ones(2)
             items.append(item)
         return collate(items)
 
     test = scene_batch(64)
     model.eval()
     with torch.no_grad():
-        before = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"])[:, :2].float().mean()
+        before = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"]).float().mean()
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
     for _ in range(150):
@@ -210,7 +208,7 @@ def test_scene_head_learns_which_object_the_image_shows():
     assert {"scene_loss", "next_token_loss"} <= set(info)
     model.eval()
     with torch.no_grad():
-        after = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"])[:, :2].float().mean()
+        after = ((model.scene_logits(model.see(test["images"])[1]) > 0).float() == test["scene"]).float().mean()
     assert after > 0.9 and after > before + 0.2, (before, after)
 
 
@@ -221,17 +219,16 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     skills = [*labels, "put the bowl in the bussing box", "put the plate in the bussing box",
               "put the bread on top", "go back to home position"]
     assert put_object("put the roast beef on the bread") == "roast beef" and put_object(labels[0]) is None
-    # the bowl is gone, the plate is there, nothing is held: pick the plate or go home
-    scene = torch.tensor([0.1, 0.9, 0.2, 0.0, 0.0, 0.1])
+    # the bowl is gone, the plate is there, nothing picked yet: pick the plate or go home
+    scene = torch.tensor([0.1, 0.9, 0.2])
     assert affordable_skills(skills, labels, scene) == ["pick up the blue plate", "go back to home position"]
     # the command under way stays allowed whatever the head says (its own pick hides the object)
-    assert "pick up the red bowl" in affordable_skills(skills, labels, scene, keep="pick up the red bowl")
-    # a slice of bread in the gripper: only its puts
-    held = torch.tensor([0.9, 0.9, 0.9, 0.0, 0.0, 0.8])
-    assert affordable_skills(skills, labels, held) == ["put the bread on top", "go back to home position"]
-    # another domain's labels are never trained on this scene: whatever they say does not count
-    assert affordable_skills(skills[1:], labels, torch.tensor([0.1, 0.9, 0.2, 0.99, 0.0, 0.1])) == \
-        ["pick up the blue plate", "go back to home position"]
+    assert "pick up the red bowl" in affordable_skills(skills, labels, scene, issued=["pick up the red bowl"])
+    # after picking a slice of bread: its puts, not the plate's
+    after_bread = affordable_skills(skills, labels, scene, issued=["pick up the blue plate", "put the plate in the bussing box",
+                                                                   "pick up one slice of bread"])
+    assert after_bread == ["pick up the blue plate", "pick up one slice of bread", "put the bread on top",
+                           "go back to home position"]
 
     # wired into decoding: a head that sees no red bowl never lets the model ask for it
     torch.manual_seed(1)
@@ -239,8 +236,8 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     cfg = HiVLMConfig(vocab=vocab, scene_labels=("pick up the red bowl", "pick up the blue plate"), **SMALL)
     model = HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach())
     with torch.no_grad():
-        model.scene_head[-1].weight.zero_()
-        model.scene_head[-1].bias.copy_(torch.tensor([-9.0, 9.0, -9.0, -9.0]))   # no bowl, a plate, nothing held
+        model.scene_head.proj[-1].weight.zero_()
+        model.scene_head.proj[-1].bias.copy_(torch.tensor([-9.0, 9.0]))   # no bowl, a plate
         for word in ("pick", "up", "the", "red", "bowl"):  # and it wants the red bowl
             model.out_bias[model.vocab_ids.tolist().index(encoder().tokenizer.token_to_id(word))] = 50.0
     save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})

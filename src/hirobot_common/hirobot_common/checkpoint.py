@@ -60,16 +60,19 @@ def load_checkpoint(path, model_type: str, config_cls, model_cls, what: str, how
     return model.eval(), doc.get("meta", {})
 
 
-def warm_start(model, path) -> list[str]:
+def warm_start(model, path, skip=()) -> list[str]:
     """Load a checkpoint's weights into ``model`` before training (``--init``): layers the checkpoint
-    lacks keep their fresh init and are returned; weights the model has no place for are an error."""
+    lacks keep their fresh init and are returned; weights the model has no place for are an error.
+    Weights under the ``skip`` prefixes are not taken (those parts come from elsewhere)."""
     from safetensors.torch import load_file
 
     path = pathlib.Path(path)
     if not (path / "model.safetensors").is_file():
         raise CheckpointError(f"--init {path}: no model.safetensors there")
+    state = {k: v for k, v in load_file(str(path / "model.safetensors")).items()
+             if not any(k.startswith(p + ".") for p in skip)}
     try:
-        missing, unexpected = model.load_state_dict(load_file(str(path / "model.safetensors")), strict=False)
+        missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a shape mismatch
         raise CheckpointError(f"--init {path} does not fit this model: {str(exc)[:300]}") from None
     if unexpected:

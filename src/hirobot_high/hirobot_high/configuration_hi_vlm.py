@@ -31,12 +31,14 @@ class HiVLMConfig:
       max_command_tokens, max_utterance_tokens: decoding limits.
     Architecture
       d_model, n_heads, layers, ff_mult: the prefix-LM transformer (prefix bidirectional, suffix causal).
-    Grounding (training only)
-      scene_labels: the pick commands of every domain. An auxiliary head on the image tokens says, for
-        each, whether that object is still to be picked and whether it is in the gripper (max over
-        tokens, binary cross-entropy against the demo's skill history): the answer's cross-entropy
-        alone leaves the colors unlearned ("the white napkin" for a beige one). Empty: no head.
-      scene_loss_weight: its weight beside the next-token loss.
+    Grounding
+      scene_labels: the pick commands of every domain. A head on the image tokens says, for each,
+        whether that object is still to be picked (log-sum-exp over tokens, binary cross-entropy). It
+        is trained first on rendered scenes whose truth the simulator knows (vision_pretrain.py): the
+        answer's cross-entropy alone leaves objects unseen (the VLM named ones not on the table), and
+        at inference it can constrain the commands (``affordances``). Empty: no head.
+      scene_loss_weight: its weight beside the next-token loss when trained with the VLM (--grounding).
+      freeze_vision: the image encoder and the head keep their (pretrained) weights in VLM training.
     Training
       lr, warmup_steps, betas, weight_decay, grad_clip, ema_decay: the low level's recipe.
     """
@@ -53,6 +55,7 @@ class HiVLMConfig:
     max_utterance_tokens: int = 32
     scene_labels: tuple = ()
     scene_loss_weight: float = 1.0
+    freeze_vision: bool = False
     d_model: int = 256
     n_heads: int = 4
     layers: int = 3

@@ -82,55 +82,51 @@ def domain_skills(domain: str, seeds=range(200)) -> list[str]:
 
 
 def scene_labels(domains) -> list[str]:
-    """The grounding head's labels: every pick command of the domains."""
-    return sorted({s for d in domains for s in _pick_labels(d)})
+    """The grounding head's labels: every pick command of an object of the domains."""
+    return sorted({s for d in domains for s in domain_pick_labels(d)})
 
 
 @functools.lru_cache(maxsize=None)
-def _pick_labels(domain: str) -> frozenset:
-    return frozenset(s for s in domain_skills(domain) if s.startswith("pick up"))
+def domain_pick_labels(domain: str) -> frozenset:
+    """The domain's picks of objects (not of a container: the grocery basket is always there)."""
+    containers = {f"pick up the {c.label}" for c in sample_layout(domain, 0).containers}
+    return frozenset(s for s in domain_skills(domain) if s.startswith("pick up") and s not in containers)
 
 
 def scene_targets(ep: Episode, labels: list[str]) -> dict:
-    """{frame index: (target (2K,), weight (2K,)) float32} for every camera frame of a demo: per label,
-    whether such an object is still to be picked, then whether it is in the gripper, from the skill
-    history. While its own pick is under way the object's two entries are unknown (weight 0); so are
-    other domains' labels (trivially absent: they would drown the loss of the ones that matter)."""
+    """{frame index: (target (K,), weight (K,)) float32} for every camera frame of a demo: per label,
+    whether such an object is still to be picked, from the skill history. While its own pick is under
+    way the object's entry is unknown (weight 0); so are other domains' labels (trivially absent: they
+    would drown the loss of the ones that matter)."""
     import bisect
 
     from hirobot_sim.expert import pick_label
 
     layout = sample_layout(ep.domain, ep.seed)
     index = {label: i for i, label in enumerate(labels)}
-    k = len(labels)
-    remaining, held = np.zeros(k, np.float32), np.zeros(k, np.float32)
+    remaining = np.zeros(len(labels), np.float32)
     for label in (pick_label(layout, o.id) for o in layout.objects):
         if label in index:
             remaining[index[label]] += 1
-    # (from control step, objects still to pick, object held, label being picked)
-    timeline = [(0, remaining.copy(), held.copy(), None)]
+    # (from control step, objects still to pick, label being picked)
+    timeline = [(0, remaining.copy(), None)]
     segments = sorted(ep.segments, key=lambda seg: seg["start"])
     for i, seg in enumerate(segments):
         label = seg["label"]
-        timeline.append((seg["start"], remaining.copy(), held.copy(), index.get(label)))
+        timeline.append((seg["start"], remaining.copy(), index.get(label)))
         retried = i + 1 < len(segments) and segments[i + 1]["label"] == label  # the grasp failed: tried again
         if label in index and not retried:
             remaining[index[label]] -= 1
-            held[:] = 0
-            held[index[label]] = 1
-        elif label.startswith("put "):
-            held[:] = 0
-        timeline.append((seg["end"], remaining.copy(), held.copy(), None))
+        timeline.append((seg["end"], remaining.copy(), None))
     starts = [t[0] for t in timeline]
-    other = [i for i, label in enumerate(labels) if label not in _pick_labels(ep.domain)]
+    mine = np.array([label in domain_pick_labels(ep.domain) for label in labels], np.float32)
     out = {}
     for f, step in enumerate(ep.image_steps):
-        _, rem, hold, picking = timeline[bisect.bisect_right(starts, int(step)) - 1]
-        weight = np.ones(2 * k, np.float32)
-        weight[other] = weight[[k + i for i in other]] = 0
+        _, rem, picking = timeline[bisect.bisect_right(starts, int(step)) - 1]
+        weight = mine.copy()
         if picking is not None:
-            weight[[picking, k + picking]] = 0
-        out[f] = (np.concatenate([rem > 0, hold > 0]).astype(np.float32), weight)
+            weight[picking] = 0
+        out[f] = ((rem > 0).astype(np.float32), weight)
     return out
 
 

@@ -18,6 +18,8 @@ import json
 import pathlib
 import sys
 
+import numpy as np
+
 from hirobot_sim.episodes import DemoDataset
 from hirobot_sim.expert import plan
 from hirobot_sim.scene import DOMAINS, sample_layout
@@ -108,37 +110,34 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
 
 
-def evaluate_grounding(runner, demos, domain: str, episodes: int = 20, every: int = 5) -> dict:
-    """How well the grounding head sees the scene on held-out frames: per label of this domain, is
-    the object still to pick (accuracy, and the F1 of "there"), and which object is held (exact)."""
+def evaluate_grounding(scene_logits, labels, demos, domain: str, size: int, episodes: int = 20, every: int = 5) -> dict:
+    """How well a grounding head sees held-out demo frames: per label of this domain, is the object
+    still to be picked (AUC, accuracy and F1 of "there" at 0.5). ``scene_logits``: (B, 3, S, S) images
+    in [0, 1] -> (B, K) logits over ``labels``."""
     import torch
 
-    from .data import image_tensor, scene_targets
+    from .data import domain_pick_labels, image_tensor, scene_targets
+    from .vision_pretrain import auc
 
-    labels = list(runner.cfg.scene_labels)
-    k = len(labels)
-    mine = [i for i, label in enumerate(labels) if label in runner.skills]
+    labels = list(labels)
+    mine = [i for i, label in enumerate(labels) if label in domain_pick_labels(domain)]
     ds = DemoDataset(demos, domain=domain)
-    right = judged = tp = fp = fn = held_right = held_judged = n_frames = 0
+    scores, truth, n_frames = [], [], 0
     for i in range(min(episodes, len(ds))):
         ep = ds.episode(i)
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for f, (target, weight) in list(scene_targets(ep, labels).items())[::every]:
             with torch.no_grad():
-                p = runner.model.scene_logits(runner.model.see(image_tensor(images[f], runner.cfg.image_size))[1])
-            p = p[0].sigmoid().numpy()
+                p = scene_logits(image_tensor(images[f], size))[0].sigmoid().numpy()
             seen = [j for j in mine if weight[j] > 0]
-            pred, true = p[seen] > 0.5, target[seen] > 0.5
-            right, judged = right + int((pred == true).sum()), judged + len(seen)
-            tp, fp, fn = tp + int((pred & true).sum()), fp + int((pred & ~true).sum()), fn + int((~pred & true).sum())
+            scores.append(p[seen])
+            truth.append(target[seen] > 0.5)
             n_frames += 1
-            if weight.min() == 0:  # a pick under way: whether it is held yet is not known
-                continue
-            held_true = max(mine, key=lambda j: target[k + j]) if target[[k + j for j in mine]].max() > 0.5 else None
-            held_pred = max(mine, key=lambda j: p[k + j]) if p[[k + j for j in mine]].max() > 0.5 else None
-            held_right, held_judged = held_right + (held_true == held_pred), held_judged + 1
-    return {"frames": n_frames, "still_to_pick_accuracy": right / max(judged, 1),
-            "still_to_pick_f1": 2 * tp / max(2 * tp + fp + fn, 1), "held_accuracy": held_right / max(held_judged, 1)}
+    p, t = np.concatenate(scores), np.concatenate(truth)
+    tp, fp, fn = int(((p > 0.5) & t).sum()), int(((p > 0.5) & ~t).sum()), int(((p <= 0.5) & t).sum())
+    return {"frames": n_frames, "still_to_pick_auc": round(auc(p, t), 4),
+            "still_to_pick_accuracy": round(float(((p > 0.5) == t).mean()), 4),
+            "still_to_pick_f1": round(2 * tp / max(2 * tp + fp + fn, 1), 4)}
 
 
 def main(argv=None) -> int:
@@ -159,8 +158,11 @@ def main(argv=None) -> int:
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():
             print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}", file=sys.stderr)
-        if getattr(getattr(policy, "model", None), "scene_head", None) is not None:
-            report[domain]["grounding"] = evaluate_grounding(policy, args.demos, domain, args.episodes)
+        model = getattr(policy, "model", None)
+        if getattr(model, "scene_head", None) is not None:
+            report[domain]["grounding"] = evaluate_grounding(lambda x: model.scene_logits(model.see(x)[1]),
+                                                             model.cfg.scene_labels, args.demos, domain,
+                                                             model.cfg.image_size, args.episodes)
             print(f"{domain:14s} grounding    {report[domain]['grounding']}", file=sys.stderr)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(report, indent=2))

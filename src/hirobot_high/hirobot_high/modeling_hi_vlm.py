@@ -33,20 +33,36 @@ ROLES = {"user": 0, "robot": 1, "command": 2}
 
 
 class ImageEncoder(nn.Module):
-    """(B, 3, S, S) in [0, 1] -> tokens (B, G*G, D), and the feature map before pooling (B, 128, S/8, S/8)."""
+    """(B, 3, S, S) in [0, 1] -> tokens (B, G*G, D). Five convolutions (S/8 feature map, receptive field
+    ~70 px at S=160: a whole object and its color) pooled to a G x G grid."""
 
     def __init__(self, cfg: HiVLMConfig):
         super().__init__()
         self.net = nn.Sequential(
             nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GELU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(64, 64, 3, padding=1), nn.GELU(),
             nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(128, 128, 3, padding=1), nn.GELU(),
             nn.AdaptiveAvgPool2d(cfg.image_grid), nn.Conv2d(128, cfg.d_model, 1))
         self.position = nn.Parameter(torch.randn(1, cfg.image_grid ** 2, cfg.d_model) * 0.02)
 
-    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.net[:6](images * 2.0 - 1.0)
-        return self.net[6:](features).flatten(2).transpose(1, 2) + self.position, features
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(images * 2.0 - 1.0).flatten(2).transpose(1, 2) + self.position
+
+
+class SceneHead(nn.Module):
+    """Image tokens (B, T, D) -> (B, K) logits: is the object of each of cfg.scene_labels still to be
+    picked. Each token says what it sees; an object is there if some token sees it: a soft max over
+    tokens (log-sum-exp, gradient to all of them, minus log T). It reads the tokens the prefix gets, so
+    what it is trained to see (vision_pretrain.py) is in the VLM's input."""
+
+    def __init__(self, cfg: HiVLMConfig):
+        super().__init__()
+        self.proj = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, len(cfg.scene_labels)))
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return torch.logsumexp(self.proj(tokens), dim=1) - math.log(tokens.shape[1])
 
 
 class Layer(nn.Module):
@@ -81,7 +97,7 @@ class HiVLM(nn.Module):
       ctx_mask    (B, C) bool                       real (not padding)
       suffix      (B, L) long                       answer token indices into cfg.vocab (training)
       suffix_mask (B, L) bool
-      scene, scene_weight (B, 2K) float             optional grounding targets (see HiVLMConfig.scene_labels)
+      scene, scene_weight (B, K) float              optional grounding targets (see HiVLMConfig.scene_labels)
     """
 
     def __init__(self, cfg: HiVLMConfig, word_vectors: torch.Tensor | None = None):
@@ -105,25 +121,28 @@ class HiVLM(nn.Module):
         self.word_out = nn.Linear(d, cfg.text_dim)
         self.out_bias = nn.Parameter(torch.zeros(v))
         self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
-        self.scene_head = nn.Sequential(nn.Conv2d(128, 128, 1), nn.GELU(), nn.Conv2d(128, 2 * len(cfg.scene_labels), 1)) \
-            if cfg.scene_labels else None
+        self.scene_head = SceneHead(cfg) if cfg.scene_labels else None
+        if cfg.freeze_vision:  # pretrained (vision_pretrain.py): keep what it learned to see
+            self.image_encoder.requires_grad_(False)
+            if self.scene_head is not None:
+                self.scene_head.requires_grad_(False)
 
     # -- pieces --------------------------------------------------------------------------------
     def see(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, 3, S, S) -> the prefix's image tokens (B, G*G, D), and the feature map the grounding head reads."""
+        """(B, 3, S, S) -> the prefix's image tokens (B, G*G, D), and the same before the segment tag (the grounding head's input)."""
         if self.training and self.cfg.augment_shift:  # the layouts are few: keep it from memorizing pixels
             images = random_shift(images[:, None], self.cfg.augment_shift)[:, 0]
-        tokens, features = self.image_encoder(images)
-        return tokens + self.segment[0], features
+        tokens = self.image_encoder(images)
+        return tokens + self.segment[0], tokens
 
     def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> tokens (B, P, D), mask (B, P) bool, the image feature map (see ``see``)."""
-        img, features = self.see(batch["images"])
+        """-> tokens (B, P, D), mask (B, P) bool, the raw image tokens (see ``see``)."""
+        img, raw = self.see(batch["images"])
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
                + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
         mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), batch["ctx_mask"]], dim=1)
-        return torch.cat([img, ctx], dim=1), mask, features
+        return torch.cat([img, ctx], dim=1), mask, raw
 
     def embed_answer(self, tokens: torch.Tensor, start: int = 0) -> torch.Tensor:
         """tokens (B, L) indices into the sub-vocabulary -> (B, L, D)."""
@@ -134,18 +153,14 @@ class HiVLM(nn.Module):
         """(B, L, D) -> (B, L, V) over the sub-vocabulary."""
         return self.word_out(self.norm(h)) @ self.word_vectors.T + self.out_bias
 
-    def scene_logits(self, features: torch.Tensor) -> torch.Tensor:
-        """(B, 128, h, w) image feature map -> (B, 2K): [still to pick | in the gripper] per scene
-        label. Each location says what it sees (before pooling: pooled tokens dilute a small object
-        with its surroundings); an object is there if some location sees it: a soft max over
-        locations (log-sum-exp, gradient to all of them, minus log h*w)."""
-        logits = self.scene_head(features).flatten(2)
-        return torch.logsumexp(logits, dim=2) - math.log(logits.shape[2])
+    def scene_logits(self, image_tokens: torch.Tensor) -> torch.Tensor:
+        """(B, T, D) raw image tokens -> (B, K): still to pick, per scene label (SceneHead)."""
+        return self.scene_head(image_tokens)
 
     # -- training ------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """Next-token cross-entropy of the answer given the prefix."""
-        prefix, pmask, features = self.embed_prefix(batch)
+        prefix, pmask, image_tokens = self.embed_prefix(batch)
         answer = batch["suffix"]
         amask = batch["suffix_mask"]
         x = torch.cat([prefix, self.embed_answer(answer[:, :-1])], dim=1)
@@ -165,7 +180,7 @@ class HiVLM(nn.Module):
         info = {"loss": float(loss.detach())}
         if self.scene_head is not None and "scene" in batch:
             weight = batch["scene_weight"]
-            scene = F.binary_cross_entropy_with_logits(self.scene_logits(features), batch["scene"], weight=weight,
+            scene = F.binary_cross_entropy_with_logits(self.scene_logits(image_tokens), batch["scene"], weight=weight,
                                                        reduction="sum")
             scene = scene / weight.sum().clamp_min(1)
             info["next_token_loss"], info["scene_loss"] = info["loss"], float(scene.detach())
@@ -177,11 +192,11 @@ class HiVLM(nn.Module):
     @torch.no_grad()
     def prefill(self, batch: dict, with_scene: bool = False):
         """Run the prefix once: (per-layer KV cache, prefix mask (B, P)), and with ``with_scene`` the
-        grounding head's probabilities (B, 2K) (None without a head)."""
-        x, pmask, features = self.embed_prefix(batch)
+        grounding head's probabilities (B, K) (None without a head)."""
+        x, pmask, image_tokens = self.embed_prefix(batch)
         scene = None
         if with_scene and self.scene_head is not None:
-            scene = self.scene_logits(features).sigmoid()
+            scene = self.scene_logits(image_tokens).sigmoid()
         mask = pmask[:, None, None, :].expand(-1, 1, x.shape[1], -1)
         cache = []
         for layer in self.layers:

@@ -77,25 +77,24 @@ def put_object(label: str) -> str | None:
     return m.group(1) if m else None
 
 
-def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, keep: str | None = None,
+def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
                       threshold: float = 0.5) -> list[str]:
-    """The skills the grounding head's ``scene`` (2K,) probabilities [still to pick | held] allow:
-    with nothing held, the picks of objects still there; holding something, the puts of that object;
-    every other skill; and ``keep`` (the command under way, which its own pick hides) whatever it says."""
-    k = len(scene_labels)
+    """The skills allowed by the grounding head's ``scene`` (K,) probabilities (still to pick) and the
+    commands ``issued`` so far (oldest first): picks of objects the head sees, puts of the object the
+    latest pick was for, every other skill, and the latest command itself whatever the head says (its
+    own pick hides the object)."""
     mine = [i for i, label in enumerate(scene_labels) if label in skills]  # other domains' entries are untrained
     available = {scene_labels[i] for i in mine if scene[i] > threshold}
-    held_i = max(mine, key=lambda i: float(scene[k + i]), default=None)
-    held = scene_labels[held_i] if held_i is not None and scene[k + held_i] > threshold else None
+    picked = next((c for c in reversed(issued) if c.startswith("pick up ")), None)
     out = []
     for label in skills:
         if label in scene_labels:
-            ok = held is None and label in available
+            ok = label in available
         elif put_object(label) is not None:
-            ok = held is not None and held.endswith(" " + put_object(label))
+            ok = picked is not None and picked.endswith(" " + put_object(label))
         else:
             ok = True
-        if ok or label == keep:
+        if ok or (issued and label == issued[-1]):
             out.append(label)
     return out
 
@@ -166,7 +165,7 @@ class HighLevelRunner:
 
     def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
         issued = [text for who, text in turns if who == "command"]
-        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, keep=issued[-1] if issued else None))
+        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued))
         if labels not in self._tries:
             if len(self._tries) > 256:
                 self._tries.clear()

@@ -25,6 +25,7 @@ from hirobot_sim.scene import DOMAINS
 from .configuration_hi_vlm import HiVLMConfig
 from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, scene_labels
 from .modeling_hi_vlm import HiVLM
+from .vision_pretrain import VISION_PARTS, load_vision
 from .pgen import CLARIFY, Generator
 
 
@@ -40,9 +41,12 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
     ap.add_argument("--log-every", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=500)
+    ap.add_argument("--vision", help="image encoder and grounding head pretrained by hirobot_high.vision_pretrain: "
+                                     "loaded and kept frozen")
     ap.add_argument("--grounding", action="store_true",
-                    help="train the grounding head too (HiVLMConfig.scene_labels; see the README for what it measured)")
-    ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init)")
+                    help="train the grounding head with the VLM on the demos' skill histories (HiVLMConfig.scene_labels)")
+    ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init; "
+                                   "with --vision, all but the image encoder and head)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -54,7 +58,10 @@ def main(argv=None) -> int:
     overrides = json.loads(args.config)
     size = overrides.get("image_size", HiVLMConfig.image_size)
     domains = args.domains.split(",")
-    grounding = scene_labels(domains) if args.grounding else []
+    vision = load_vision(args.vision) if args.vision else None
+    grounding = list(vision.cfg.scene_labels) if vision else scene_labels(domains) if args.grounding else []
+    if vision:
+        overrides["freeze_vision"] = not args.grounding
     examples, frames, scenes, n_episodes = demo_conversations(
         args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
         episodes_per_domain=args.episodes, seed=args.seed, labels=grounding)
@@ -73,8 +80,17 @@ def main(argv=None) -> int:
         if list(init_vocab) != list(vocab):
             raise SystemExit(f"--init {args.init}: its answer vocabulary differs from this data's "
                              f"({len(init_vocab)} vs {len(vocab)} tokens): train on the same demos and --seed")
-        new = warm_start(model, args.init)
+        new = warm_start(model, args.init, skip=VISION_PARTS if vision else ())
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
+    if vision and not (pathlib.Path(args.out) / "train_state.pt").is_file():
+        try:
+            for part in VISION_PARTS:
+                getattr(model, part).load_state_dict(getattr(vision, part).state_dict())
+        except RuntimeError as exc:
+            raise SystemExit(f"--vision {args.vision} does not fit this model's config "
+                             f"(image_size, image_grid, d_model): {str(exc)[:300]}") from None
+        print(f"image encoder and grounding head from {args.vision}"
+              f"{' (trained on)' if args.grounding else ' (frozen)'}", file=sys.stderr)
     data = Conversations(examples, frames, cfg, scenes)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())

@@ -115,6 +115,34 @@ class World:
     def base_pose(self) -> np.ndarray:
         return self.data.qpos[self.base_qpos:self.base_qpos + 3].copy() if self.layout.mobile else np.zeros(3)
 
+    # -- posing (synthetic scenes: hirobot_high.vision_pretrain) ------------------------------
+    def set_base_pose(self, x: float, y: float, yaw: float) -> None:
+        """Put the mobile base (and what rides on it) at a pose without driving there."""
+        self.data.qpos[self.base_qpos:self.base_qpos + 3] = (x, y, yaw)
+        mujoco.mj_forward(self.model, self.data)  # cameras too
+        self._enforce_attachments()
+
+    def set_object_position(self, name: str, pos, ride_on: str | None = None) -> None:
+        """Teleport a free body to ``pos`` (at rest); ``ride_on``: a free body it then moves with (the basket)."""
+        adr, vadr = self.qadr[name], self.vadr[name]
+        self.data.qpos[adr:adr + 3] = pos
+        self.data.qvel[vadr:vadr + 6] = 0.0
+        self.attached.pop(name, None)
+        if ride_on is not None:
+            self._attach(name, self.body[ride_on])
+        mujoco.mj_forward(self.model, self.data)  # cameras too
+
+    def set_arm_configuration(self, arm: int, q: np.ndarray) -> None:
+        """Joint positions of one arm (and the same position targets, so it stays there)."""
+        self.data.qpos[self.arm_qpos[arm]] = q
+        self.data.ctrl[self.arm_ctrl[arm]] = q
+        mujoco.mj_forward(self.model, self.data)  # cameras too
+
+    def settle(self, seconds: float = 0.2) -> None:
+        """Let the physics run with the robot holding still (objects come to rest)."""
+        for _ in range(int(seconds / self.model.opt.timestep)):
+            self._physics_step()
+
     # -- stepping ----------------------------------------------------------------------------
     def step(self, action: np.ndarray) -> None:
         """Apply one (already validated) action for one control period."""

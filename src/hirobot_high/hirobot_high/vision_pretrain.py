@@ -1,0 +1,306 @@
+"""Pretrain the high level's image encoder on what is still to be picked, from simulated scenes.
+
+Trained on next-token loss alone over ~500 demo layouts, the VLM named objects that were not on the
+table (every table-bussing pick failure of its held-out evaluation). The simulator knows the truth of
+every scene it renders, so the encoder first learns to see: for each pick command of the three domains,
+is that object still to be picked in this image. Thousands of random layouts (seeds from
+``FIRST_SEED``, far from the demos' and the held-out ones), each seen several times with a random share
+of its objects already put away where the task puts them (the bin, the box, the sandwich stack, the
+basket), the arms in random poses over the table (occlusion), the grocery base at the start, the shelf
+or the checkout table. The head reads the very image tokens the VLM's prefix gets, so what it learns
+is there for the VLM; ``hirobot_high.train --vision`` then trains the VLM on top of the frozen encoder.
+
+  python -m hirobot_high.vision_pretrain render --out scenes --layouts 3000,1500,1500 --workers 2
+  python -m hirobot_high.vision_pretrain train --scenes scenes --out checkpoints/high_vision --steps 4000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hirobot_sim.scene import DOMAINS
+
+from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
+from .modeling_hi_vlm import ImageEncoder, SceneHead, random_shift
+
+FIRST_SEED = 100_000      # layouts of the pretraining scenes: never a demo's (0...) or a held-out one's (1000...)
+SHARD_LAYOUTS = 50        # layouts per file: the unit of resuming
+HELD_OUT_SHARDS = 1       # per domain, the last shard is kept out of training (its AUC is reported)
+VISION_PARTS = ("image_encoder", "scene_head")   # what the VLM takes from a pretrained ScenePretrainer
+
+
+# --- scenes ------------------------------------------------------------------------------------------
+def start_state(world) -> tuple:
+    return world.data.qpos.copy(), world.data.ctrl.copy(), dict(world.attached)
+
+
+def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
+    """Pose ``world`` (whose ``start_state`` is ``start``) as a random moment of its task; returns the
+    ids of the objects still to be picked."""
+    from hirobot_sim.expert import BASKET_SLOTS, SHELF_STOP, TABLE_STOP, IKError, home_configuration, place_target, solve_ik
+
+    from .intent import natural_destination
+
+    qpos, ctrl, attached = start
+    world.data.qpos[:] = qpos
+    world.data.ctrl[:] = ctrl  # else the arms drive to the last view's pose while objects settle
+    world.data.qvel[:] = 0.0
+    world.attached = dict(attached)
+    lay = world.layout
+    objects = [o.id for o in lay.objects]
+    done_share = rng.uniform(0.0, 1.0)
+    done = [o for o in objects if rng.random() < done_share]
+    if lay.domain == "sandwich":  # the stack starts with bread
+        done.sort(key=lambda o: lay.object(o).kind != "bread")
+    if lay.mobile:  # the task's moments: nothing taken yet at the start, all of it at the checkout
+        where = rng.integers(3)
+        stop = [(0.0, 0.0, 0.0), SHELF_STOP, TABLE_STOP][where]
+        done = [[], done, objects][where]
+        world.set_base_pose(stop[0] + rng.normal(0, 0.03), stop[1] + rng.normal(0, 0.03), stop[2] + rng.normal(0, 0.05))
+        R = world.data.xmat[world.body["basket"]].reshape(3, 3)
+        for i, o in enumerate(done):
+            slot = BASKET_SLOTS[i % len(BASKET_SLOTS)]
+            pos = world.position("basket") + R @ np.array([slot[0], slot[1], 0.0])
+            world.set_object_position(o, pos + [0.0, 0.0, lay.object(o).kind_info.half_height + 0.005], ride_on="basket")
+    else:
+        stack: list = []
+        height: dict = {}  # dropped into a box one above the other: overlapping bodies would fly apart
+        for o in done:
+            dest, half = natural_destination(lay, o), lay.object(o).kind_info.half_height
+            pos, _ = place_target(world, o, dest, stack)
+            lift = 0.0 if dest == "cutting_board" else height.get(dest, 0.0) + half
+            world.set_object_position(o, pos + [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), lift + 0.005])
+            height[dest] = height.get(dest, 0.0) + 2 * half
+            stack.append(o)
+        world.settle(0.4)
+    remaining = [o for o in objects if o not in done]
+    for arm in range(len(world.arms)):
+        q = home_configuration(world, arm)
+        if rng.random() < 0.7:  # reaching over the table, maybe toward an object
+            target = world.position(rng.choice(remaining)).copy() if remaining and rng.random() < 0.6 else \
+                world.grip_position(arm) + rng.uniform([-0.15, -0.2, -0.15], [0.15, 0.2, 0.05])
+            target = target + [0.0, 0.0, rng.uniform(0.03, 0.2)]
+            try:
+                q = solve_ik(world, arm, target, iters=60)
+            except IKError:
+                pass
+        world.set_arm_configuration(arm, q + rng.normal(0, 0.05, q.shape))
+    return set(remaining)
+
+
+def render_shard(domain: str, first_seed: int, layouts: int, views: int, size: int, labels: list[str]) -> dict:
+    """{images (N, 3, size, size) uint8, target (N, K) float32 (1: still to pick), weight (N, K)}."""
+    import cv2
+
+    from hirobot_sim.expert import pick_label
+    from hirobot_sim.world import World
+
+    from .data import domain_pick_labels
+
+    index = {label: i for i, label in enumerate(labels)}
+    weight = np.zeros(len(labels), np.float32)
+    weight[[index[s] for s in domain_pick_labels(domain) if s in index]] = 1.0
+    rng = np.random.default_rng([first_seed, DOMAINS.index(domain)])
+    images, targets = [], []
+    for seed in range(first_seed, first_seed + layouts):
+        world = World(domain, seed)
+        start = start_state(world)
+        for _ in range(views):
+            remaining = random_view(world, rng, start)
+            image = world.render(OVERVIEW_CAMERA[domain])
+            images.append(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1))
+            t = np.zeros(len(labels), np.float32)
+            for o in remaining:
+                t[index[pick_label(world.layout, o)]] = 1.0
+            targets.append(t)
+        world.close()
+    return {"images": np.stack(images), "target": np.stack(targets), "weight": np.tile(weight, (len(targets), 1))}
+
+
+def _render_job(job) -> str:
+    domain, first, layouts, views, size, labels, path = job
+    shard = render_shard(domain, first, layouts, views, size, labels)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **shard)
+    tmp.rename(path)
+    return path.name
+
+
+def render(out, layouts: dict, views: int, size: int, workers: int) -> None:
+    """Write ``out/{domain}_{first seed}.npz`` shards; those already there are kept (resumable)."""
+    import multiprocessing as mp
+
+    from .data import scene_labels
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    labels = scene_labels(DOMAINS)
+    (out / "labels.json").write_text(json.dumps(labels, indent=1))
+    jobs = []
+    for d_i, domain in enumerate(DOMAINS):
+        for k in range(math.ceil(layouts.get(domain, 0) / SHARD_LAYOUTS)):
+            first = FIRST_SEED + 100_000 * d_i + k * SHARD_LAYOUTS
+            path = out / f"{domain}_{first}.npz"
+            if not path.is_file():
+                jobs.append((domain, first, min(SHARD_LAYOUTS, layouts[domain] - k * SHARD_LAYOUTS), views, size, labels, path))
+    print(f"{len(jobs)} shards to render into {out}", file=sys.stderr)
+    t0 = time.monotonic()
+    with mp.get_context("spawn").Pool(max(1, workers)) as pool:
+        for i, name in enumerate(pool.imap_unordered(_render_job, jobs), 1):
+            rate = i / (time.monotonic() - t0)
+            print(f"[{i}/{len(jobs)}] {name}  eta {(len(jobs) - i) / rate / 60:.1f} min", file=sys.stderr, flush=True)
+
+
+# --- pretraining -------------------------------------------------------------------------------------
+class ScenePretrainer(nn.Module):
+    """The VLM's image encoder and grounding head alone: (B, 3, S, S) -> (B, K) logits, BCE on the truth."""
+
+    def __init__(self, cfg: HiVLMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.image_encoder = ImageEncoder(cfg)
+        self.scene_head = SceneHead(cfg)
+
+    def logits(self, images: torch.Tensor) -> torch.Tensor:
+        return self.scene_head(self.image_encoder(images))
+
+    def forward(self, batch: dict):
+        images = batch["images"].float() / 255.0
+        if self.training and self.cfg.augment_shift:
+            images = random_shift(images[:, None], self.cfg.augment_shift)[:, 0]
+        w = batch["weight"]
+        loss = F.binary_cross_entropy_with_logits(self.logits(images), batch["target"], weight=w, reduction="sum")
+        loss = loss / w.sum().clamp_min(1)
+        return loss, {"loss": float(loss.detach())}
+
+
+def load_vision(path) -> ScenePretrainer:
+    from hirobot_common.checkpoint import load_checkpoint
+
+    return load_checkpoint(path, "hi_vision", HiVLMConfig, ScenePretrainer, "pretrained vision",
+                           "python -m hirobot_high.vision_pretrain train")[0]
+
+
+class Scenes(torch.utils.data.Dataset):
+    def __init__(self, shards: list):
+        self.images = np.concatenate([s["images"] for s in shards])
+        self.target = np.concatenate([s["target"] for s in shards])
+        self.weight = np.concatenate([s["weight"] for s in shards])
+
+    def __len__(self):
+        return len(self.images)
+
+    def __getitem__(self, i):
+        return {"images": torch.from_numpy(self.images[i]), "target": torch.from_numpy(self.target[i]),
+                "weight": torch.from_numpy(self.weight[i])}
+
+
+def load_shards(folder) -> tuple[list[str], dict, dict]:
+    """(labels, {domain: training shards}, {domain: held-out shards}), in today's label order."""
+    from .data import scene_labels
+
+    folder = pathlib.Path(folder)
+    if not (folder / "labels.json").is_file():
+        raise SystemExit(f"{folder}: no rendered scenes (labels.json); run `vision_pretrain render --out {folder}`")
+    rendered = json.loads((folder / "labels.json").read_text())
+    labels = scene_labels(DOMAINS)
+    missing = set(labels) - set(rendered)
+    if missing:
+        raise SystemExit(f"{folder} was rendered without labels {sorted(missing)}: render it again")
+    columns = [rendered.index(label) for label in labels]
+    train_s, held = {}, {}
+    for domain in DOMAINS:
+        paths = sorted(folder.glob(f"{domain}_*.npz"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+        shards = []
+        for p in paths:
+            with np.load(p) as z:
+                shards.append({"images": z["images"], "target": z["target"][:, columns], "weight": z["weight"][:, columns]})
+        train_s[domain], held[domain] = shards[:-HELD_OUT_SHARDS], shards[-HELD_OUT_SHARDS:]
+    return labels, train_s, held
+
+
+def auc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Probability that a random positive outranks a random negative (ties half)."""
+    pos, neg = scores[positive], scores[~positive]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    order = np.argsort(np.concatenate([pos, neg]), kind="stable")
+    ranks = np.empty(len(order))
+    ranks[order] = np.arange(1, len(order) + 1)
+    return float((ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+@torch.no_grad()
+def evaluate_scenes(model, shard: dict, batch: int = 64) -> dict:
+    """AUC and accuracy at 0.5 of "still to pick" over the domain's labels on held-out scenes."""
+    model.eval()
+    probs = torch.cat([model.logits(torch.from_numpy(shard["images"][i:i + batch]).float() / 255.0).sigmoid()
+                       for i in range(0, len(shard["images"]), batch)]).numpy()
+    mine = shard["weight"][0] > 0
+    p, t = probs[:, mine].ravel(), shard["target"][:, mine].ravel() > 0.5
+    return {"auc": round(auc(p, t), 4), "accuracy": round(float(((p > 0.5) == t).mean()), 4),
+            "exact_scenes": round(float(((probs[:, mine] > 0.5) == (shard["target"][:, mine] > 0.5)).all(1).mean()), 4),
+            "n": int(len(probs))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="render labelled scenes (resumable)")
+    r.add_argument("--out", required=True)
+    r.add_argument("--layouts", default="3000,1500,1500", help=f"layouts per domain ({','.join(DOMAINS)})")
+    r.add_argument("--views", type=int, default=4, help="random moments per layout")
+    r.add_argument("--image-size", type=int, default=HiVLMConfig.image_size)
+    r.add_argument("--workers", type=int, default=2)
+    t = sub.add_parser("train", help="train the encoder and head (resumable)")
+    t.add_argument("--scenes", required=True)
+    t.add_argument("--out", required=True)
+    t.add_argument("--steps", type=int, default=4000)
+    t.add_argument("--batch-size", type=int, default=32)
+    t.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    if args.cmd == "render":
+        counts = [int(n) for n in args.layouts.split(",")]
+        if len(counts) != len(DOMAINS):
+            ap.error(f"--layouts needs {len(DOMAINS)} numbers ({','.join(DOMAINS)})")
+        render(args.out, dict(zip(DOMAINS, counts)), args.views, args.image_size, args.workers)
+        return 0
+
+    from hirobot_common.checkpoint import save_checkpoint
+    from hirobot_common.training import train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    labels, train_shards, held = load_shards(args.scenes)
+    cfg = HiVLMConfig(scene_labels=labels, **json.loads(args.config))
+    data = Scenes([s for d in DOMAINS for s in train_shards[d]])
+    model = ScenePretrainer(cfg)
+    print(f"{len(data)} training scenes, {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters",
+          file=sys.stderr)
+
+    def save(ema, step):
+        scores = {d: evaluate_scenes(ema, held[d][0]) for d in DOMAINS if held[d]}
+        print(f"step {step}: held-out scenes {json.dumps(scores)}", file=sys.stderr, flush=True)
+        save_checkpoint(ema, args.out, "hi_vision", meta={"step": step, "scenes": len(data), "held_out": scores})
+
+    train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
+          save_every=500, title="still-to-pick BCE")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -18,10 +18,10 @@ UTTERANCES = ["Sure, I'll clean up the table.", "Ok, I'll leave the red bowl.", 
 SMALL = dict(d_model=64, n_heads=4, layers=2, image_size=32, image_grid=2)
 
 
-def make_model(seed=0):
+def make_model(seed=0, **overrides):
     torch.manual_seed(seed)
     vocab = build_vocab(SKILLS + UTTERANCES)
-    cfg = HiVLMConfig(vocab=vocab, **SMALL)
+    cfg = HiVLMConfig(vocab=vocab, **{**SMALL, **overrides})
     return HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach()), cfg
 
 
@@ -33,8 +33,9 @@ def sample(cfg, turns, command, utterance, seed=0):
     return item
 
 
-def test_cached_decoding_matches_the_full_blockwise_masked_forward_pass():
-    model, cfg = make_model()
+@pytest.mark.parametrize("scene_labels", [(), ("pick up the red bowl", "pick up the blue plate")])
+def test_cached_decoding_matches_the_full_blockwise_masked_forward_pass(scene_labels):
+    model, cfg = make_model(scene_labels=scene_labels)  # with a grounding head: its scene token in the prefix
     model.eval()
     batch = collate([sample(cfg, [["user", "clean the table"]], SKILLS[0], UTTERANCES[0])])
     prefix, pmask, _ = model.embed_prefix(batch)
@@ -242,8 +243,21 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
             model.out_bias[model.vocab_ids.tolist().index(encoder().tokenizer.token_to_id(word))] = 50.0
     save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
     image = np.zeros((64, 64, 3), np.uint8)
-    free = HighLevelRunner(tmp_path / "ck", "table_bussing")
-    grounded = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=True)
+    free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    grounded = HighLevelRunner(tmp_path / "ck", "table_bussing")
     for words in ["clean the table", "get the bowl", "stop"]:
         assert free.decide(image, [["user", words]]).command == "pick up the red bowl"
         assert grounded.decide(image, [["user", words]]).command in ("pick up the blue plate", "go back to home position")
+
+
+def test_image_dropout_hides_the_image_tokens_in_training_only_and_keeps_the_scene_token():
+    labels = ("pick up the red bowl", "pick up the blue plate")
+    model, cfg = make_model(scene_labels=labels, image_dropout=1.0)
+    batch = collate([sample(cfg, [["user", "clean the table"]], SKILLS[0], UTTERANCES[0], seed=i) for i in range(3)])
+    n = cfg.image_grid ** 2
+    model.train()
+    _, mask, _ = model.embed_prefix(batch)
+    assert not mask[:, :n].any() and mask[:, n].all()   # the image tokens hidden, the scene token seen
+    model.eval()
+    _, mask, _ = model.embed_prefix(batch)
+    assert mask[:, :n + 1].all()

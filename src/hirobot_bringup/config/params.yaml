@@ -23,7 +23,8 @@ high_level:
     period: 1.0               # seconds between periodic re-plans (user messages re-plan at once)
     threads: 1
     max_image_age: 1.0
-    affordances: false        # true: decode only commands the grounding head sees as possible (checkpoints with one)
+    affordances: true         # decode only commands the grounding head sees as possible (checkpoints with one)
+    affordance_threshold: 0.5 # how sure the head must be that an object is there to allow its pick
 
 text_to_speech:
   ros__parameters:

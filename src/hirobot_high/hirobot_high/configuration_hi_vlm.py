@@ -39,6 +39,9 @@ class HiVLMConfig:
         at inference it can constrain the commands (``affordances``). Empty: no head.
       scene_loss_weight: its weight beside the next-token loss when trained with the VLM (--grounding).
       freeze_vision: the image encoder and the head keep their (pretrained) weights in VLM training.
+      image_dropout: in training, the share of examples whose image tokens are hidden (the scene token
+        stays): a few hundred demo layouts are easy to memorize pixel by pixel, and a model that did
+        so ignores what the head sees on a new table.
     Training
       lr, warmup_steps, betas, weight_decay, grad_clip, ema_decay: the low level's recipe.
     """
@@ -56,6 +59,7 @@ class HiVLMConfig:
     scene_labels: tuple = ()
     scene_loss_weight: float = 1.0
     freeze_vision: bool = False
+    image_dropout: float = 0.0
     d_model: int = 256
     n_heads: int = 4
     layers: int = 3

@@ -32,12 +32,13 @@ from .pgen import Generator
 HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "handwritten_interactions.jsonl"
 
 
-def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = False):
+def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
+                affordance_threshold: float = 0.5):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint, domain, affordances=affordances)
+    return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold)
 
 
 def planned_segments(ep) -> list:
@@ -147,13 +148,15 @@ def main(argv=None) -> int:
     ap.add_argument("--demos", required=True, help="held-out demo episodes (seeds 1000+)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--affordances", action="store_true",
-                    help="decode only the skills the grounding head sees as possible (checkpoints with one)")
+    ap.add_argument("--no-affordances", action="store_true",
+                    help="ablation: decode any skill, not only those the grounding head sees as possible")
+    ap.add_argument("--affordance-threshold", type=float, default=0.5)
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
     for domain in args.domains.split(","):
-        policy = make_policy(args.method, args.checkpoint, domain, affordances=args.affordances)
+        policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
+                             affordance_threshold=args.affordance_threshold)
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():

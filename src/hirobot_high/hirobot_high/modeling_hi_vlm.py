@@ -1,6 +1,7 @@
 """The high-level policy: a small prefix-LM vision-language model.
 
-Prefix (bidirectional): image tokens of the overview camera, then the conversation: each user turn as
+Prefix (bidirectional): image tokens of the overview camera (with a grounding head, one more token: its
+probabilities of what is still to be picked), then the conversation: each user turn as
 its contextual all-MiniLM-L6-v2 token features (frozen, pretrained: the language knowledge), each robot
 utterance and each issued command as one MiniLM sentence embedding, all tagged with their role and how
 many turns ago they happened. Suffix (causal): the answer
@@ -122,6 +123,7 @@ class HiVLM(nn.Module):
         self.out_bias = nn.Parameter(torch.zeros(v))
         self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
         self.scene_head = SceneHead(cfg) if cfg.scene_labels else None
+        self.scene_in = nn.Linear(len(cfg.scene_labels), d) if cfg.scene_labels else None
         if cfg.freeze_vision:  # pretrained (vision_pretrain.py): keep what it learned to see
             self.image_encoder.requires_grad_(False)
             if self.scene_head is not None:
@@ -138,10 +140,16 @@ class HiVLM(nn.Module):
     def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> tokens (B, P, D), mask (B, P) bool, the raw image tokens (see ``see``)."""
         img, raw = self.see(batch["images"])
+        if self.scene_head is not None:  # what the head sees, as one more image token
+            img = torch.cat([img, self.scene_in(self.scene_logits(raw).sigmoid())[:, None] + self.segment[0]], dim=1)
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
                + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
-        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), batch["ctx_mask"]], dim=1)
+        seen = torch.ones(img.shape[:2], dtype=torch.bool, device=img.device)
+        if self.training and self.cfg.image_dropout and self.scene_head is not None:
+            hidden = torch.rand(img.shape[0], device=img.device) < self.cfg.image_dropout
+            seen[:, :self.cfg.image_grid ** 2] &= ~hidden[:, None]
+        mask = torch.cat([seen, batch["ctx_mask"]], dim=1)
         return torch.cat([img, ctx], dim=1), mask, raw
 
     def embed_answer(self, tokens: torch.Tensor, start: int = 0) -> torch.Tensor:

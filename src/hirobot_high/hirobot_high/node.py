@@ -42,7 +42,8 @@ class HighLevelNode(Node):
         self.declare_parameter("period", 1.0)
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 1.0)
-        self.declare_parameter("affordances", False)  # commands only for what the grounding head sees
+        self.declare_parameter("affordances", True)  # commands only for what the grounding head sees
+        self.declare_parameter("affordance_threshold", 0.5)  # how sure the head must be that an object is there
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -58,7 +59,8 @@ class HighLevelNode(Node):
             if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
                 checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint
             self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value),
-                                          affordances=bool(p("affordances").value))
+                                          affordances=bool(p("affordances").value),
+                                          affordance_threshold=float(p("affordance_threshold").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -3,9 +3,8 @@
 The command is decoded greedily inside a trie of the domain's skill labels, so it is always one the low
 level was trained on; the utterance is free text over the model's vocabulary. With ``affordances`` and
 a grounding head (HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the
-model itself sees it: picks of objects still there when the gripper is empty, puts of the object it
-holds, the rest always (SayCan's affordance idea, from the VLM's own head instead of a value
-function). Shared by the ROS node, the evaluation and the benchmark, so all three run exactly the
+model itself sees it: picks of objects still there, puts of the object the latest pick was for, the
+rest always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared by the ROS node, the evaluation and the benchmark, so all three run exactly the
 same inference.
 """
 
@@ -101,9 +100,10 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
 
 class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one;
-    off by default: a head that sees poorly removes right commands, see the README)."""
+    measured in the README: it is what makes the pretrained eyes count)."""
 
-    def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = False):
+    def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
+                 affordance_threshold: float = 0.5):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -116,6 +116,7 @@ class HighLevelRunner:
         self.index = {tok: i for i, tok in enumerate(self.cfg.vocab)}
         self.trie = SkillTrie(skills, self.index)
         self.affordances = affordances and self.model.scene_head is not None
+        self.affordance_threshold = affordance_threshold
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -165,7 +166,7 @@ class HighLevelRunner:
 
     def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
         issued = [text for who, text in turns if who == "command"]
-        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued))
+        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold))
         if labels not in self._tries:
             if len(self._tries) > 256:
                 self._tries.clear()

@@ -56,15 +56,17 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed + rank)
     overrides = json.loads(args.config)
-    size = overrides.get("image_size", HiVLMConfig.image_size)
     domains = args.domains.split(",")
     vision = load_vision(args.vision) if args.vision else None
     grounding = list(vision.cfg.scene_labels) if vision else scene_labels(domains) if args.grounding else []
     if vision:
         overrides["freeze_vision"] = not args.grounding
+        for field in ("image_size", "image_grid", "d_model"):  # what the pretrained encoder was made for
+            overrides.setdefault(field, getattr(vision.cfg, field))
+    size = overrides.get("image_size", HiVLMConfig.image_size)
     examples, frames, scenes, n_episodes = demo_conversations(
         args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
-        episodes_per_domain=args.episodes, seed=args.seed, labels=grounding)
+        episodes_per_domain=args.episodes, seed=args.seed, labels=grounding if args.grounding else [])
     if not examples:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2

@@ -1,17 +1,18 @@
 """Pretrain the high level's image encoder on what is still to be picked, from simulated scenes.
 
 Trained on next-token loss alone over ~500 demo layouts, the VLM named objects that were not on the
-table (every table-bussing pick failure of its held-out evaluation). The simulator knows the truth of
+table (all 16 table-bussing pick failures kept in its held-out evaluation report). The simulator knows the truth of
 every scene it renders, so the encoder first learns to see: for each pick command of the three domains,
 is that object still to be picked in this image. Thousands of random layouts (seeds from
 ``FIRST_SEED``, far from the demos' and the held-out ones), each seen several times with a random share
 of its objects already put away where the task puts them (the bin, the box, the sandwich stack, the
 basket), the arms in random poses over the table (occlusion), the grocery base at the start, the shelf
 or the checkout table. The head reads the very image tokens the VLM's prefix gets, so what it learns
-is there for the VLM; ``hirobot_high.train --vision`` then trains the VLM on top of the frozen encoder.
+is there for the VLM; ``hirobot_high.train --vision`` then trains the VLM on top of the frozen encoder,
+and decoding keeps to what the head sees (``affordances``, policy.py).
 
-  python -m hirobot_high.vision_pretrain render --out scenes --layouts 3000,1500,1500 --workers 2
-  python -m hirobot_high.vision_pretrain train --scenes scenes --out checkpoints/high_vision --steps 4000
+  python -m hirobot_high.vision_pretrain render --out scenes --layouts 5000,2500,2500 --workers 2
+  python -m hirobot_high.vision_pretrain train --scenes scenes --out checkpoints/high_vision   # 3000 steps of 64
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ from .modeling_hi_vlm import ImageEncoder, SceneHead, random_shift
 FIRST_SEED = 100_000      # layouts of the pretraining scenes: never a demo's (0...) or a held-out one's (1000...)
 SHARD_LAYOUTS = 50        # layouts per file: the unit of resuming
 HELD_OUT_SHARDS = 1       # per domain, the last shard is kept out of training (its AUC is reported)
+OTHER_DOMAIN_WEIGHT = 0.05
+# a small conv net learns fast here: a higher rate, and an EMA that keeps up (0.999 trailed by ~1000
+# steps, held-out AUC 0.58 where the raw weights had 0.97)
+PRETRAIN_DEFAULTS = {"lr": 1e-3, "ema_decay": 0.99}
 VISION_PARTS = ("image_encoder", "scene_head")   # what the VLM takes from a pretrained ScenePretrainer
 
 
@@ -113,7 +118,10 @@ def render_shard(domain: str, first_seed: int, layouts: int, views: int, size: i
     rng = np.random.default_rng([first_seed, DOMAINS.index(domain)])
     images, targets = [], []
     for seed in range(first_seed, first_seed + layouts):
-        world = World(domain, seed)
+        try:
+            world = World(domain, seed)
+        except RuntimeError:  # a layout that cannot be placed without overlap: there are plenty more
+            continue
         start = start_state(world)
         for _ in range(views):
             remaining = random_view(world, rng, start)
@@ -224,7 +232,11 @@ def load_shards(folder) -> tuple[list[str], dict, dict]:
         shards = []
         for p in paths:
             with np.load(p) as z:
-                shards.append({"images": z["images"], "target": z["target"][:, columns], "weight": z["weight"][:, columns]})
+                weight = z["weight"][:, columns]
+                # other domains' objects are never there: cheap negatives, at a small weight, that keep
+                # the head's every output meaningful for the VLM's scene token
+                shards.append({"images": z["images"], "target": z["target"][:, columns],
+                               "weight": np.where(weight > 0, weight, OTHER_DOMAIN_WEIGHT).astype(np.float32)})
         train_s[domain], held[domain] = shards[:-HELD_OUT_SHARDS], shards[-HELD_OUT_SHARDS:]
     return labels, train_s, held
 
@@ -246,7 +258,7 @@ def evaluate_scenes(model, shard: dict, batch: int = 64) -> dict:
     model.eval()
     probs = torch.cat([model.logits(torch.from_numpy(shard["images"][i:i + batch]).float() / 255.0).sigmoid()
                        for i in range(0, len(shard["images"]), batch)]).numpy()
-    mine = shard["weight"][0] > 0
+    mine = shard["weight"][0] == 1
     p, t = probs[:, mine].ravel(), shard["target"][:, mine].ravel() > 0.5
     return {"auc": round(auc(p, t), 4), "accuracy": round(float(((p > 0.5) == t).mean()), 4),
             "exact_scenes": round(float(((probs[:, mine] > 0.5) == (shard["target"][:, mine] > 0.5)).all(1).mean()), 4),
@@ -258,15 +270,15 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("render", help="render labelled scenes (resumable)")
     r.add_argument("--out", required=True)
-    r.add_argument("--layouts", default="3000,1500,1500", help=f"layouts per domain ({','.join(DOMAINS)})")
+    r.add_argument("--layouts", default="5000,2500,2500", help=f"layouts per domain ({','.join(DOMAINS)})")
     r.add_argument("--views", type=int, default=4, help="random moments per layout")
     r.add_argument("--image-size", type=int, default=HiVLMConfig.image_size)
     r.add_argument("--workers", type=int, default=2)
     t = sub.add_parser("train", help="train the encoder and head (resumable)")
     t.add_argument("--scenes", required=True)
     t.add_argument("--out", required=True)
-    t.add_argument("--steps", type=int, default=4000)
-    t.add_argument("--batch-size", type=int, default=32)
+    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--batch-size", type=int, default=64)
     t.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=0)
@@ -286,7 +298,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     labels, train_shards, held = load_shards(args.scenes)
-    cfg = HiVLMConfig(scene_labels=labels, **json.loads(args.config))
+    cfg = HiVLMConfig(scene_labels=labels, **{**PRETRAIN_DEFAULTS, **json.loads(args.config)})
     data = Scenes([s for d in DOMAINS for s in train_shards[d]])
     model = ScenePretrainer(cfg)
     print(f"{len(data)} training scenes, {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters",

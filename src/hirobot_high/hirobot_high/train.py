@@ -25,8 +25,8 @@ from hirobot_sim.scene import DOMAINS
 from .configuration_hi_vlm import HiVLMConfig
 from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, scene_labels
 from .modeling_hi_vlm import HiVLM
-from .vision_pretrain import VISION_PARTS, load_vision
 from .pgen import CLARIFY, Generator
+from .vision_pretrain import VISION_PARTS, load_vision
 
 
 def main(argv=None) -> int:

@@ -3,6 +3,8 @@ MuJoCo shows, the pretraining runs end to end, and the VLM keeps the pretrained 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -87,3 +89,8 @@ def test_missing_scenes_or_a_wrong_checkpoint_fail_clearly(tmp_path):
         vision_pretrain.main(["train", "--scenes", str(tmp_path), "--out", str(tmp_path / "o")])
     with pytest.raises(CheckpointError, match="no pretrained vision checkpoint"):
         vision_pretrain.load_vision(tmp_path)
+    # a shard cut short (a crash mid-write from an older copy, a full disk): named, with the way out
+    (tmp_path / "labels.json").write_text(json.dumps(scene_labels(DOMAINS)))
+    (tmp_path / f"sandwich_{vision_pretrain.FIRST_SEED}.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(SystemExit, match="sandwich_100000.npz cannot be read.*render"):
+        vision_pretrain.load_shards(tmp_path)

@@ -23,6 +23,7 @@ import math
 import pathlib
 import sys
 import time
+import zipfile
 
 import numpy as np
 import torch
@@ -231,12 +232,16 @@ def load_shards(folder) -> tuple[list[str], dict, dict]:
         paths = sorted(folder.glob(f"{domain}_*.npz"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
         shards = []
         for p in paths:
-            with np.load(p) as z:
-                weight = z["weight"][:, columns]
-                # other domains' objects are never there: cheap negatives, at a small weight, that keep
-                # the head's every output meaningful for the VLM's scene token
-                shards.append({"images": z["images"], "target": z["target"][:, columns],
-                               "weight": np.where(weight > 0, weight, OTHER_DOMAIN_WEIGHT).astype(np.float32)})
+            try:
+                with np.load(p) as z:
+                    images, target, weight = z["images"], z["target"][:, columns], z["weight"][:, columns]
+            except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+                raise SystemExit(f"{p} cannot be read ({exc}): delete it and run `vision_pretrain render "
+                                 f"--out {folder}` again, which renders only the missing shards") from None
+            # other domains' objects are never there: cheap negatives, at a small weight, that keep
+            # the head's every output meaningful for the VLM's scene token
+            shards.append({"images": images, "target": target,
+                           "weight": np.where(weight > 0, weight, OTHER_DOMAIN_WEIGHT).astype(np.float32)})
         train_s[domain], held[domain] = shards[:-HELD_OUT_SHARDS], shards[-HELD_OUT_SHARDS:]
     return labels, train_s, held
 

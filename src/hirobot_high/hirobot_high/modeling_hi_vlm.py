@@ -137,11 +137,13 @@ class HiVLM(nn.Module):
         tokens = self.image_encoder(images)
         return tokens + self.segment[0], tokens
 
-    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> tokens (B, P, D), mask (B, P) bool, the raw image tokens (see ``see``)."""
+    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """-> tokens (B, P, D), mask (B, P) bool, the grounding head's logits (B, K) (None without a head)."""
         img, raw = self.see(batch["images"])
+        scene = None
         if self.scene_head is not None:  # what the head sees, as one more image token
-            img = torch.cat([img, self.scene_in(self.scene_logits(raw).sigmoid())[:, None] + self.segment[0]], dim=1)
+            scene = self.scene_logits(raw)
+            img = torch.cat([img, self.scene_in(scene.sigmoid())[:, None] + self.segment[0]], dim=1)
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
                + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
@@ -150,7 +152,7 @@ class HiVLM(nn.Module):
             hidden = torch.rand(img.shape[0], device=img.device) < self.cfg.image_dropout
             seen[:, :self.cfg.image_grid ** 2] &= ~hidden[:, None]
         mask = torch.cat([seen, batch["ctx_mask"]], dim=1)
-        return torch.cat([img, ctx], dim=1), mask, raw
+        return torch.cat([img, ctx], dim=1), mask, scene
 
     def embed_answer(self, tokens: torch.Tensor, start: int = 0) -> torch.Tensor:
         """tokens (B, L) indices into the sub-vocabulary -> (B, L, D)."""
@@ -168,7 +170,7 @@ class HiVLM(nn.Module):
     # -- training ------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """Next-token cross-entropy of the answer given the prefix."""
-        prefix, pmask, image_tokens = self.embed_prefix(batch)
+        prefix, pmask, scene_logits = self.embed_prefix(batch)
         answer = batch["suffix"]
         amask = batch["suffix_mask"]
         x = torch.cat([prefix, self.embed_answer(answer[:, :-1])], dim=1)
@@ -186,9 +188,9 @@ class HiVLM(nn.Module):
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
         loss = (loss * valid.reshape(-1).float()).sum() / valid.sum().clamp_min(1)
         info = {"loss": float(loss.detach())}
-        if self.scene_head is not None and "scene" in batch:
+        if scene_logits is not None and "scene" in batch:
             weight = batch["scene_weight"]
-            scene = F.binary_cross_entropy_with_logits(self.scene_logits(image_tokens), batch["scene"], weight=weight,
+            scene = F.binary_cross_entropy_with_logits(scene_logits, batch["scene"], weight=weight,
                                                        reduction="sum")
             scene = scene / weight.sum().clamp_min(1)
             info["next_token_loss"], info["scene_loss"] = info["loss"], float(scene.detach())
@@ -201,10 +203,9 @@ class HiVLM(nn.Module):
     def prefill(self, batch: dict, with_scene: bool = False):
         """Run the prefix once: (per-layer KV cache, prefix mask (B, P)), and with ``with_scene`` the
         grounding head's probabilities (B, K) (None without a head)."""
-        x, pmask, image_tokens = self.embed_prefix(batch)
-        scene = None
-        if with_scene and self.scene_head is not None:
-            scene = self.scene_logits(image_tokens).sigmoid()
+        x, pmask, scene = self.embed_prefix(batch)
+        if scene is not None:
+            scene = scene.sigmoid()
         mask = pmask[:, None, None, :].expand(-1, 1, x.shape[1], -1)
         cache = []
         for layer in self.layers:

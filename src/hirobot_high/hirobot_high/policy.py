@@ -4,8 +4,8 @@ The command is decoded greedily inside a trie of the domain's skill labels, so i
 level was trained on; the utterance is free text over the model's vocabulary. With ``affordances`` and
 a grounding head (HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the
 model itself sees it: picks of objects still there, puts of the object the latest pick was for, the
-rest always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared by the ROS node, the evaluation and the benchmark, so all three run exactly the
-same inference.
+rest always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared
+by the ROS node, the evaluation and the benchmark, so all three run exactly the same inference.
 """
 
 from __future__ import annotations

@@ -64,8 +64,7 @@ class World:
         if self.layout.mobile:
             self._attach("basket", self.model.body("mobile_base").id)
         mujoco.mj_forward(self.model, self.data)
-        for _ in range(100):  # let objects settle
-            self._physics_step()
+        self.settle(0.2)
         self.time = 0.0
         self.initial_positions = {o.id: self.position(o.id).copy() for o in self.layout.objects}
 

@@ -31,9 +31,8 @@ PHRASES = [
 ]
 OFF_TOPIC = ["what is the weather like in paris today", "my grandmother grew tomatoes in her garden",
              "the train to london leaves at nine thirty"]
-# Regression floors, not the goal: issue 6 asks for 0.9 clean / 0.8 at 10 dB and the engine is not
-# there yet (measured 0.83 / 0.44 at min_confidence 0.2, which let off-topic speech through); these catch it getting worse.
-FLOOR_CLEAN, FLOOR_NOISY = 0.7, 0.3
+# issue 6's targets, which the default engine (Whisper rescoring the expected phrases) meets over the topic
+FLOOR_CLEAN, FLOOR_NOISY = 0.9, 0.8
 STT = [executable_path("hirobot_speech", "speech_to_text"), "--ros-args", "-p", "domain:=table_bussing", "-p", "seed:=1004"]
 
 
@@ -161,6 +160,17 @@ def test_cli_speaks_to_a_wav_and_listens_to_it(tmp_path):
     assert spoken.returncode == 0 and wav.is_file(), spoken.stderr
     heard = run_hirobot("listen", "--wav", str(wav), "--domain", "table_bussing", "--seed", "1004", timeout=120)
     assert heard.returncode == 0 and heard.stdout.strip() == "leave the rest", heard.stdout + heard.stderr
+    # the lighter engine answers through the same interface
+    heard = run_hirobot("listen", "--wav", str(wav), "--engine", "pocketsphinx", "--domain", "table_bussing",
+                        "--seed", "1004", timeout=120)
+    assert heard.returncode == 0 and heard.stdout.strip() == "leave the rest", heard.stdout + heard.stderr
     (tmp_path / "bad.wav").write_bytes(b"RIFF nonsense")
     bad = run_hirobot("listen", "--wav", str(tmp_path / "bad.wav"))
     assert bad.returncode == 2 and "not a readable WAV" in bad.stderr, bad.stderr
+
+
+def test_missing_whisper_model_is_a_clear_error(tmp_path):
+    from hirobot_speech.stt import WhisperEngine
+
+    with pytest.raises(RuntimeError, match="no Whisper model"):
+        WhisperEngine(["leave the rest"], model_dir=str(tmp_path))

@@ -35,7 +35,7 @@ text_to_speech:
 
 speech_to_text:
   ros__parameters:
-    engine: pocketsphinx
+    engine: whisper           # whisper (Whisper tiny.en, rescoring the expected phrases) or pocketsphinx
     min_confidence: 0.6       # below it: nothing is published (logged as not understood)
     output_topic: /hirobot/interjection
     domain: ""                # scene to expect before the first episode status

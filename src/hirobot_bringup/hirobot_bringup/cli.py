@@ -399,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wav", required=True, help="16-bit PCM WAV, any rate (resampled to 16 kHz mono)")
     p.add_argument("--domain", default="", help="bias to this scene's objects (with --seed)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--engine", default="pocketsphinx")
+    p.add_argument("--engine", default="whisper", help="whisper (default) or pocketsphinx")
     p.add_argument("--min-confidence", type=float, default=0.6)
     p.set_defaults(func=cmd_listen)
     p = sub.add_parser("speak", help="say something with text-to-speech (to the sound device or a WAV file)")

@@ -44,7 +44,7 @@ def scene_object_names(domain: str, seed: int) -> list[str]:
 class SpeechToTextNode(Node):
     def __init__(self):
         super().__init__("speech_to_text")
-        self.declare_parameter("engine", "pocketsphinx")
+        self.declare_parameter("engine", "whisper")
         self.declare_parameter("min_confidence", 0.6)
         self.declare_parameter("output_topic", topics.INTERJECTION)
         self.declare_parameter("domain", "")   # the scene to expect until an episode status says otherwise

@@ -5,7 +5,6 @@ survived; text-to-speech publishes audio and WAV files and lets a newer utteranc
 from __future__ import annotations
 
 import json
-import math
 import time
 
 import numpy as np
@@ -13,7 +12,8 @@ import pytest
 
 from conftest import peer
 from hirobot_bringup.launcher import executable_path
-from hirobot_speech.audio import RATE, AudioError, VoiceActivityDetector, read_wav, to_mono16k, write_wav
+from hirobot_speech.audio import (RATE, AudioError, VoiceActivityDetector, read_wav, to_mono16k, with_white_noise,
+                                  write_wav)
 from hirobot_speech.stt import word_accuracy
 from hirobot_speech.tts import EspeakEngine
 
@@ -34,12 +34,6 @@ OFF_TOPIC = ["what is the weather like in paris today", "my grandmother grew tom
 # issue 6's targets, which the default engine (Whisper rescoring the expected phrases) meets over the topic
 FLOOR_CLEAN, FLOOR_NOISY = 0.9, 0.8
 STT = [executable_path("hirobot_speech", "speech_to_text"), "--ros-args", "-p", "domain:=table_bussing", "-p", "seed:=1004"]
-
-
-def noisy(x: np.ndarray, snr_db: float, rng) -> np.ndarray:
-    speech = x[np.abs(x) > 100].astype(np.float64)
-    y = x + rng.normal(size=len(x)) * math.sqrt(np.mean(speech ** 2) / 10 ** (snr_db / 10))
-    return np.clip(y, -32768, 32767).astype(np.int16)
 
 
 def aligned_accuracy(refs: list[str], heard: list[str]) -> float:
@@ -85,7 +79,7 @@ def test_round_trip_over_the_audio_topic(spawn, tmp_path):
         for i, phrase in enumerate(PHRASES):
             x = tts.synthesize(phrase)
             refs.append(phrase)
-            for name, audio in (("clean", x), ("noise_10db", noisy(x, 10, rng))):
+            for name, audio in (("clean", x), ("noise_10db", with_white_noise(x, 10, rng))):
                 path = tmp_path / f"{name}_{voice}_{i:02d}.wav"
                 write_wav(path, audio)
                 sets[name].append(str(path))

@@ -24,6 +24,14 @@ def resample(x: np.ndarray, rate: int, target: int = RATE) -> np.ndarray:
     return np.interp(np.linspace(0, len(x) - 1, n), np.arange(len(x)), x.astype(np.float64)).astype(np.int16)
 
 
+def with_white_noise(x: np.ndarray, snr_db: float, rng: np.random.Generator) -> np.ndarray:
+    """int16 speech plus white noise at ``snr_db`` below the speech's power (samples above 100 count
+    as speech, so leading and trailing quiet does not dilute it): the noisy test condition."""
+    speech = x[np.abs(x) > 100].astype(np.float64)
+    y = x + rng.normal(size=len(x)) * np.sqrt(np.mean(speech ** 2) / 10 ** (snr_db / 10))
+    return np.clip(y, -32768, 32767).astype(np.int16)
+
+
 def to_mono16k(samples, rate: int, channels: int = 1) -> np.ndarray:
     """Validate raw samples (from a message or a file) and bring them to 16 kHz mono int16."""
     x = np.asarray(samples)

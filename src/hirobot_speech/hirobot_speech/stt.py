@@ -8,14 +8,15 @@ The default, WhisperEngine, runs Whisper tiny.en (CTranslate2 weights shipped in
 transcribes freely (beam search, 5 hypotheses), takes the expected phrases nearest in spelling to
 those hypotheses as candidates, and rescores every candidate by Whisper's own per-token likelihood of
 it given the audio (forced alignment: the encoder runs once). The answer is the likeliest candidate;
-its confidence compares that likelihood with the free transcription's, so a sentence unlike every
-expected phrase (off-topic talk) scores low however clearly it was said.
+its confidence compares that likelihood, and its spelling, with the free transcription's, so a
+sentence unlike every expected phrase (off-topic talk) scores low however clearly it was said.
 
 PocketSphinxEngine (lighter, less accurate) runs CMU PocketSphinx with the en-us acoustic model its
-package ships over the same phrases. It decodes twice: with a whole-phrase grammar (the answer: one expected phrase, or a path that ends inside one
-when nothing fits) and with a bigram language model of the same phrases, which can also say something
-else. Confidence: 0 when no complete phrase fits (off-topic talk and noise end there: the node
-publishes nothing), else 0.5 plus half the two decodes' word agreement.
+package ships over the same phrases. It decodes twice: with a whole-phrase grammar (the answer: one
+expected phrase, or a path that ends inside one when nothing fits) and with a bigram language model of
+the same phrases, which can also say something else. Confidence: 0 when no complete phrase fits
+(off-topic talk and noise end there: the node publishes nothing), else 0.5 plus half the two decodes'
+word agreement.
 """
 
 from __future__ import annotations

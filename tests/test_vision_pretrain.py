@@ -94,3 +94,14 @@ def test_missing_scenes_or_a_wrong_checkpoint_fail_clearly(tmp_path):
     (tmp_path / f"sandwich_{vision_pretrain.FIRST_SEED}.npz").write_bytes(b"PK\x03\x04 truncated")
     with pytest.raises(SystemExit, match="sandwich_100000.npz cannot be read.*render"):
         vision_pretrain.load_shards(tmp_path)
+
+
+def test_detection_scores_rank_and_threshold_like_their_definitions():
+    detection_scores = vision_pretrain.detection_scores
+    positive = np.array([True, True, False, False, True])
+    perfect = detection_scores(np.array([0.9, 0.8, 0.1, 0.2, 0.7]), positive)
+    assert perfect == {"auc": 1.0, "accuracy": 1.0, "f1": 1.0}
+    # one negative (0.85) outranks two of the three positives; it and the 0.4 positive are wrong at 0.5
+    mixed = detection_scores(np.array([0.9, 0.6, 0.85, 0.2, 0.4]), positive)
+    assert mixed["auc"] == round(4 / 6, 4) and mixed["accuracy"] == 0.6
+    assert mixed["f1"] == round(2 * 2 / (2 * 2 + 1 + 1), 4)

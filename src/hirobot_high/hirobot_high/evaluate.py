@@ -118,7 +118,7 @@ def evaluate_grounding(scene_logits, labels, demos, domain: str, size: int, epis
     import torch
 
     from .data import domain_pick_labels, image_tensor, scene_targets
-    from .vision_pretrain import auc
+    from .vision_pretrain import detection_scores
 
     labels = list(labels)
     mine = [i for i, label in enumerate(labels) if label in domain_pick_labels(domain)]
@@ -134,11 +134,8 @@ def evaluate_grounding(scene_logits, labels, demos, domain: str, size: int, epis
             scores.append(p[seen])
             truth.append(target[seen] > 0.5)
             n_frames += 1
-    p, t = np.concatenate(scores), np.concatenate(truth)
-    tp, fp, fn = int(((p > 0.5) & t).sum()), int(((p > 0.5) & ~t).sum()), int(((p <= 0.5) & t).sum())
-    return {"frames": n_frames, "still_to_pick_auc": round(auc(p, t), 4),
-            "still_to_pick_accuracy": round(float(((p > 0.5) == t).mean()), 4),
-            "still_to_pick_f1": round(2 * tp / max(2 * tp + fp + fn, 1), 4)}
+    scored = detection_scores(np.concatenate(scores), np.concatenate(truth))
+    return {"frames": n_frames, **{f"still_to_pick_{name}": value for name, value in scored.items()}}
 
 
 def main(argv=None) -> int:

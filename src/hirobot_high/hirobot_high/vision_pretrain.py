@@ -257,15 +257,24 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
     return float((ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
+def detection_scores(p: np.ndarray, positive: np.ndarray) -> dict:
+    """AUC, and accuracy and F1 of "positive" at p > 0.5: (N,) probabilities against (N,) bools."""
+    said = p > 0.5
+    tp, fp, fn = int((said & positive).sum()), int((said & ~positive).sum()), int((~said & positive).sum())
+    return {"auc": round(auc(p, positive), 4), "accuracy": round(float((said == positive).mean()), 4),
+            "f1": round(2 * tp / max(2 * tp + fp + fn, 1), 4)}
+
+
 @torch.no_grad()
 def evaluate_scenes(model, shard: dict, batch: int = 64) -> dict:
-    """AUC and accuracy at 0.5 of "still to pick" over the domain's labels on held-out scenes."""
+    """AUC, accuracy and F1 at 0.5 of "still to pick" over the domain's labels on held-out scenes, and
+    the share of scenes with every label right."""
     model.eval()
     probs = torch.cat([model.logits(torch.from_numpy(shard["images"][i:i + batch]).float() / 255.0).sigmoid()
                        for i in range(0, len(shard["images"]), batch)]).numpy()
     mine = shard["weight"][0] == 1
     p, t = probs[:, mine].ravel(), shard["target"][:, mine].ravel() > 0.5
-    return {"auc": round(auc(p, t), 4), "accuracy": round(float(((p > 0.5) == t).mean()), 4),
+    return {**detection_scores(p, t),
             "exact_scenes": round(float(((probs[:, mine] > 0.5) == (shard["target"][:, mine] > 0.5)).all(1).mean()), 4),
             "n": int(len(probs))}
 

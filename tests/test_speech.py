@@ -163,8 +163,12 @@ def test_cli_speaks_to_a_wav_and_listens_to_it(tmp_path):
     assert bad.returncode == 2 and "not a readable WAV" in bad.stderr, bad.stderr
 
 
-def test_missing_whisper_model_is_a_clear_error(tmp_path):
-    from hirobot_speech.stt import WhisperEngine
+def test_missing_whisper_model_is_a_clear_error(spawn, tmp_path):
+    from conftest import run_hirobot
 
-    with pytest.raises(RuntimeError, match="no Whisper model"):
-        WhisperEngine(["leave the rest"], model_dir=str(tmp_path))
+    node = spawn([*STT, "-p", f"model_dir:={tmp_path}"], "stt_no_model")
+    assert node.wait(60) == 2 and "no Whisper model" in node.text(), node.text()
+    wav = tmp_path / "said.wav"
+    write_wav(wav, EspeakEngine().synthesize("leave the rest"))
+    cli = run_hirobot("listen", "--wav", str(wav), "--model-dir", str(tmp_path / "nowhere"))
+    assert cli.returncode == 2 and "no Whisper model" in cli.stderr, cli.stderr

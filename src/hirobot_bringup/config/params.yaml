@@ -36,6 +36,7 @@ text_to_speech:
 speech_to_text:
   ros__parameters:
     engine: whisper           # whisper (Whisper tiny.en, rescoring the expected phrases) or pocketsphinx
+    model_dir: ""             # whisper: another faster-whisper model directory ("" = the shipped tiny.en)
     min_confidence: 0.6       # below it: nothing is published (logged as not understood)
     output_topic: /hirobot/interjection
     domain: ""                # scene to expect before the first episode status

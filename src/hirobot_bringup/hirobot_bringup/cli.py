@@ -289,7 +289,12 @@ def cmd_listen(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     names = scene_object_names(args.domain, args.seed) if args.domain else None
-    text, confidence = make_engine(args.engine, expected_phrases(names)).transcribe(audio)
+    try:
+        engine = make_engine(args.engine, expected_phrases(names), args.model_dir)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    text, confidence = engine.transcribe(audio)
     if not text or confidence < args.min_confidence:
         print(f"not understood (best guess {text!r}, confidence {confidence:.2f})", file=sys.stderr)
         return EXIT_FAIL
@@ -400,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--domain", default="", help="bias to this scene's objects (with --seed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--engine", default="whisper", help="whisper (default) or pocketsphinx")
+    p.add_argument("--model-dir", default="", help="whisper: a faster-whisper model directory (default: shipped tiny.en)")
     p.add_argument("--min-confidence", type=float, default=0.6)
     p.set_defaults(func=cmd_listen)
     p = sub.add_parser("speak", help="say something with text-to-speech (to the sound device or a WAV file)")

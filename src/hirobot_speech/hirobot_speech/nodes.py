@@ -45,15 +45,18 @@ class SpeechToTextNode(Node):
     def __init__(self):
         super().__init__("speech_to_text")
         self.declare_parameter("engine", "whisper")
+        self.declare_parameter("model_dir", "")  # whisper: a faster-whisper model directory ("" = shipped tiny.en)
         self.declare_parameter("min_confidence", 0.6)
         self.declare_parameter("output_topic", topics.INTERJECTION)
         self.declare_parameter("domain", "")   # the scene to expect until an episode status says otherwise
         self.declare_parameter("seed", 0)
         p = self.get_parameter
         self.engine_name = str(p("engine").value)
+        self.model_dir = str(p("model_dir").value)
         self.min_confidence = float(p("min_confidence").value)
         self.scene = (str(p("domain").value), int(p("seed").value)) if p("domain").value else None
-        self.engine = make_engine(self.engine_name, expected_phrases(scene_object_names(*self.scene) if self.scene else None))
+        phrases = expected_phrases(scene_object_names(*self.scene) if self.scene else None)
+        self.engine = make_engine(self.engine_name, phrases, self.model_dir)
         self.vad = VoiceActivityDetector()
         self.jobs: queue.Queue = queue.Queue()
         self._throttle = Throttle()
@@ -90,7 +93,7 @@ class SpeechToTextNode(Node):
                 return
             try:
                 if kind == "scene":
-                    self.engine = make_engine(self.engine_name, expected_phrases(scene_object_names(*item)))
+                    self.engine = make_engine(self.engine_name, expected_phrases(scene_object_names(*item)), self.model_dir)
                     self.get_logger().info(f"vocabulary of {item[0]} seed {item[1]}: {len(self.engine.phrases)} phrases")
                     continue
                 ended, audio = item

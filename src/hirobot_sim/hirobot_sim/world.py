@@ -56,9 +56,7 @@ class World:
         from .expert import home_configuration  # IK lives with the expert
 
         for k in range(len(self.arms)):
-            q = home_configuration(self, k)
-            self.data.qpos[self.arm_qpos[k]] = q
-            self.data.ctrl[self.arm_ctrl[k]] = q
+            self.set_arm_configuration(k, home_configuration(self, k))
             self.data.qpos[self.finger_qpos[k]] = GRIPPER_OPEN
             self.data.ctrl[self.grip_ctrl[k]] = GRIPPER_OPEN
         if self.layout.mobile:

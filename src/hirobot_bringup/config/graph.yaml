@@ -18,7 +18,7 @@ nodes:
   - name: high_level
     package: hirobot_high
     executable: high_level
-    enabled: false          # until the high-level checkpoint ships (issue 5)
+    enabled: false          # the demo and the evaluation enable it (--enable high_level)
   - name: text_to_speech
     package: hirobot_speech
     executable: text_to_speech

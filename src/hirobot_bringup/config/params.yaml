@@ -56,7 +56,7 @@ bag_recorder:
              "/hirobot/action_chunk", "/hirobot/joint_states", "/hirobot/episode_status",
              "/hirobot/camera/shoulder/image_raw", "/hirobot/camera/wrist/image_raw", "/hirobot/camera/front/image_raw",
              "/hirobot/camera/base/image_raw", "/hirobot/camera/left_wrist/image_raw",
-             "/hirobot/camera/right_wrist/image_raw"]
+             "/hirobot/camera/right_wrist/image_raw", "/hirobot/audio/in", "/hirobot/audio/out"]
     compression: none         # none | zstd | lz4 (MCAP chunk compression)
     flush_period: 0.5         # seconds; the most a killed recorder can lose
     discovery_period: 0.25

@@ -395,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1004, help="scene layout (default 1004, never trained on)")
     p.add_argument("--seconds", type=float, default=40.0)
     p.add_argument("--interactive", action="store_true", help="type the interjections yourself")
+    p.add_argument("--spoken", action="store_true",
+                   help="say the script's interjections (espeak-ng audio to the speech_to_text node)")
     p.add_argument("--out", default="demo_output", help="folder for demo.mp4, the bag, speech WAVs, summary.json")
     p.add_argument("--launch-arg", action="append", default=[], help="passed on to `hirobot launch`")
     p.set_defaults(func=cmd_demo)

@@ -4,6 +4,8 @@ an MP4 with the cameras and an overlay of who said what and the current command,
   hirobot demo                                   table bussing, the default script
   hirobot demo --domain sandwich --seconds 90
   hirobot demo --interactive                     type interjections (a line starting "prompt:" is a new task)
+  hirobot demo --spoken                          say the interjections: espeak-ng audio on /hirobot/audio/in,
+                                                 heard by the speech_to_text node
 
 The graph (robot bridge, low level, high level, text to speech, bag recorder) runs under `hirobot
 launch` in a child process; this process is the director: it says the script's lines at their times,
@@ -37,7 +39,7 @@ CAMERAS = {"table_bussing": ("front", "wrist"), "sandwich": ("base", "left_wrist
 class Director:
     """Says the script, films the cameras with an overlay, and keeps the numbers for the summary."""
 
-    def __init__(self, node, domain: str, video_path: pathlib.Path, fps: float = 10.0):
+    def __init__(self, node, domain: str, video_path: pathlib.Path, fps: float = 10.0, spoken: bool = False):
         import cv2
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Image
@@ -45,14 +47,14 @@ class Director:
 
         from hirobot_common import topics
         from hirobot_common.ros_util import safe_subscription
-        from hirobot_msgs.msg import Command, EpisodeStatus, Utterance
+        from hirobot_msgs.msg import AudioChunk, Command, EpisodeStatus, Utterance
 
         self.node, self.domain, self.cv2 = node, domain, cv2
         self.cameras = CAMERAS[domain]
         self.images = {c: np.zeros((224, 224, 3), np.uint8) for c in self.cameras}
         self.user, self.robot, self.command = "", "", ""
         self.status = None
-        self.commands, self.said, self.heard_at, self.latencies = [], [], {}, []
+        self.commands, self.said, self.heard_at, self.latencies, self.heard = [], [], {}, [], []
         self.lock = threading.Lock()
         sensor = QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT)
         for cam in self.cameras:
@@ -63,6 +65,13 @@ class Director:
         self.pubs = {"prompt": node.create_publisher(String, topics.PROMPT, 10),
                      "interjection": node.create_publisher(String, topics.INTERJECTION, 10)}
         self.String = String
+        self.voice = None
+        if spoken:  # interjections go out as speech; what the speech-to-text node makes of them comes back
+            from hirobot_speech.tts import EspeakEngine
+
+            self.voice, self.AudioChunk = EspeakEngine(), AudioChunk
+            self.audio_pub = node.create_publisher(AudioChunk, topics.AUDIO_IN, 50)
+            safe_subscription(node, String, topics.INTERJECTION, lambda m: self.heard.append(m.data), 10)
         self.writer = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (224 * len(self.cameras), 224 + 96))
         self.frames = 0
 
@@ -72,8 +81,8 @@ class Director:
 
     def on_command(self, msg) -> None:
         with self.lock:
-            if msg.user_text and msg.user_text in self.heard_at:
-                self.latencies.append(time.monotonic() - self.heard_at.pop(msg.user_text))
+            if msg.user_text and _plain(msg.user_text) in self.heard_at:
+                self.latencies.append(time.monotonic() - self.heard_at.pop(_plain(msg.user_text)))
             if msg.skill != self.command:
                 self.commands.append(msg.skill)
             self.command = msg.skill
@@ -86,11 +95,30 @@ class Director:
         self.status = msg
 
     def say(self, kind: str, words: str) -> None:
-        with self.lock:
-            self.heard_at[words] = time.monotonic()
         self.user = words
+        self.node.get_logger().info(f"user ({kind}{', spoken' if self.voice and kind == 'interjection' else ''}): {words}")
+        if self.voice and kind == "interjection":
+            threading.Thread(target=self.speak, args=(words,), daemon=True).start()
+            return
+        with self.lock:
+            self.heard_at[_plain(words)] = time.monotonic()
         self.pubs[kind].publish(self.String(data=words))
-        self.node.get_logger().info(f"user ({kind}): {words}")
+
+    def speak(self, words: str) -> None:
+        """The words as 0.1 s audio blocks in real time, then quiet so the listener's VAD ends the
+        utterance; the latency then counts from the end of speech."""
+        from hirobot_speech.audio import RATE
+
+        rng = np.random.default_rng(0)
+        audio = np.concatenate([self.voice.synthesize(words), rng.normal(0, 30, RATE).astype(np.int16)])
+        block, start, end_of_speech = RATE // 10, time.monotonic(), None
+        for i in range(0, len(audio), block):
+            self.audio_pub.publish(self.AudioChunk(sample_rate=RATE, channels=1, samples=audio[i:i + block].tolist()))
+            if end_of_speech is None and i + block >= len(audio) - RATE:
+                end_of_speech = time.monotonic()
+                with self.lock:
+                    self.heard_at[_plain(words)] = end_of_speech
+            time.sleep(max(0.0, start + (i + block) / RATE - time.monotonic()))
 
     def film(self, t: float) -> None:
         cv2 = self.cv2
@@ -110,13 +138,21 @@ class Director:
                 "task": st.task if st else None, "goal": st.goal if st else None,
                 "task_progress": round(st.progress, 3) if st else None, "violations": st.violations if st else None,
                 "commands_issued": self.commands, "robot_said": self.said,
+                **({"robot_heard": self.heard} if self.voice else {}),
                 "user_to_command_latency_ms": [round(x * 1000) for x in self.latencies], "video_frames": self.frames}
 
     def close(self) -> None:
         self.writer.release()
 
 
-def launch_graph(domain: str, seed: int, out: pathlib.Path, extra: list[str]) -> subprocess.Popen:
+def _plain(text: str) -> str:
+    """Words only: what was said and what speech-to-text wrote back compare equal."""
+    from hirobot_speech.stt import normalize
+
+    return normalize(text)
+
+
+def launch_graph(domain: str, seed: int, out: pathlib.Path, extra: list[str], spoken: bool = False) -> subprocess.Popen:
     root = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
     cmd = [sys.executable, "-m", "hirobot_bringup.cli", "launch",
            "--enable", "low_level", "--enable", "high_level", "--enable", "text_to_speech", "--enable", "bag_recorder",
@@ -124,7 +160,9 @@ def launch_graph(domain: str, seed: int, out: pathlib.Path, extra: list[str]) ->
            "--set", f"robot_bridge.task={TASKS[domain]}",
            "--set", f"low_level.checkpoint={root / 'checkpoints' / f'low_{domain}'}",
            "--set", f"high_level.domain={domain}", "--set", f"bag_recorder.output={out / 'bag'}",
-           "--set", f"text_to_speech.wav_dir={out / 'speech'}", *extra]
+           "--set", f"text_to_speech.wav_dir={out / 'speech'}",
+           *(["--enable", "speech_to_text", "--set", f"speech_to_text.domain={domain}",
+              "--set", f"speech_to_text.seed={seed}"] if spoken else []), *extra]
     return subprocess.Popen(cmd, stdout=open(out / "graph.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -140,12 +178,12 @@ def run(args) -> int:
         print(f"error: no low-level checkpoint for {args.domain} at {low}; train one with "
               f"`python -m hirobot_low.train --domain {args.domain}`", file=sys.stderr)
         return 2
-    graph = launch_graph(args.domain, args.seed, out, args.launch_arg)
+    graph = launch_graph(args.domain, args.seed, out, args.launch_arg, spoken=args.spoken)
     script = [] if args.interactive else list(SCRIPTS[args.domain])
     code = 0
     with ros_context():
         node = rclpy.create_node("demo_director")
-        director = Director(node, args.domain, out / "demo.mp4")
+        director = Director(node, args.domain, out / "demo.mp4", spoken=args.spoken)
         spinner = threading.Thread(target=rclpy.spin, args=(node,), daemon=True)
         spinner.start()
         if args.interactive:
@@ -195,6 +233,8 @@ def print_summary(s: dict, out: pathlib.Path) -> None:
     print(f"commands issued ({len(s['commands_issued'])}): " + " -> ".join(s["commands_issued"][:12])
           + (" ..." if len(s["commands_issued"]) > 12 else ""))
     print(f"robot said: {' | '.join(s['robot_said'][:6])}")
+    if "robot_heard" in s:
+        print(f"robot heard: {' | '.join(s['robot_heard']) or 'nothing'}")
     if lat:
         print(f"user words -> new command: median {int(np.median(lat))} ms, max {max(lat)} ms ({len(lat)} times)")
     print(f"video {out / 'demo.mp4'} ({s['video_frames']} frames), bag {out / 'bag'}, speech {out / 'speech'}")

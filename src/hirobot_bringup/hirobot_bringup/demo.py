@@ -166,9 +166,21 @@ def launch_graph(domain: str, seed: int, out: pathlib.Path, extra: list[str], sp
     return subprocess.Popen(cmd, stdout=open(out / "graph.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
+def wait_for_listeners(node, listeners: dict, timeout: float) -> list[str]:
+    """Wait until each topic has its node (``{topic: node name}``) subscribed; -> the nodes still missing."""
+    deadline = time.monotonic() + timeout
+    while True:
+        missing = [name for topic, name in listeners.items()
+                   if name not in {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}]
+        if not missing or time.monotonic() > deadline:
+            return missing
+        time.sleep(0.2)
+
+
 def run(args) -> int:
     import rclpy
 
+    from hirobot_common import topics
     from hirobot_common.ros_util import ros_context
 
     out = pathlib.Path(args.out)
@@ -202,7 +214,13 @@ def run(args) -> int:
                 print(f"error: the graph stopped (see {out / 'graph.log'})", file=sys.stderr)
                 return 1
             time.sleep(0.2)
-        time.sleep(3.0)  # let the high level and the low level subscribe
+        # the script starts once its listeners are up: a prompt sent before the high level subscribes
+        # is lost (volatile topic), and loading Whisper beside it can take the high level a while
+        listeners = {topics.PROMPT: "high_level", topics.COMMAND: "low_level",
+                     **({topics.AUDIO_IN: "speech_to_text"} if args.spoken else {})}
+        missing = wait_for_listeners(node, listeners, timeout=90)
+        if missing:
+            print(f"warning: no {', '.join(missing)} listening yet; starting anyway", file=sys.stderr)
         t0 = time.monotonic()
         try:
             while (t := time.monotonic() - t0) < args.seconds:

@@ -110,6 +110,9 @@ class SpeechToTextNode(Node):
 
     def close(self) -> None:
         self.jobs.put(("stop", None))
+        # a transcription under way finishes first: a process leaving while its thread is inside
+        # CTranslate2 aborts ("terminate called without an active exception")
+        self.worker.join(timeout=5.0)
 
 
 class TextToSpeechNode(Node):

@@ -14,7 +14,7 @@ def test_demo_runs_end_to_end_and_leaves_bag_video_and_summary(tmp_path):
 
     out = tmp_path / "demo"
     # the interjection at 14 s is spoken: espeak-ng audio -> speech_to_text -> high level
-    result = run_hirobot("demo", "--spoken", "--seconds", "24", "--out", str(out), timeout=400)
+    result = run_hirobot("demo", "--spoken", "--seconds", "28", "--out", str(out), timeout=400)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "task progress" in result.stdout and "commands issued" in result.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -26,7 +26,7 @@ def test_demo_runs_end_to_end_and_leaves_bag_video_and_summary(tmp_path):
     frames = 0
     while video.read()[0]:
         frames += 1
-    assert frames >= 180, frames                              # 10 fps for 24 s
+    assert frames >= 220, frames                              # 10 fps for 28 s
     topics = {m.topic for m in BagReader(out / "bag").messages()}
     assert {"/hirobot/command", "/hirobot/prompt", "/hirobot/interjection", "/hirobot/utterance",
             "/hirobot/action_chunk", "/hirobot/joint_states", "/hirobot/audio/in", "/hirobot/audio/out"} <= topics, topics

@@ -107,18 +107,15 @@ class Director:
     def speak(self, words: str) -> None:
         """The words as 0.1 s audio blocks in real time, then quiet so the listener's VAD ends the
         utterance; the latency then counts from the end of speech."""
-        from hirobot_speech.audio import RATE
+        from hirobot_speech.audio import RATE, paced_blocks
 
-        rng = np.random.default_rng(0)
-        audio = np.concatenate([self.voice.synthesize(words), rng.normal(0, 30, RATE).astype(np.int16)])
-        block, start, end_of_speech = RATE // 10, time.monotonic(), None
-        for i in range(0, len(audio), block):
-            self.audio_pub.publish(self.AudioChunk(sample_rate=RATE, channels=1, samples=audio[i:i + block].tolist()))
-            if end_of_speech is None and i + block >= len(audio) - RATE:
-                end_of_speech = time.monotonic()
+        speech = self.voice.synthesize(words)
+        quiet = np.random.default_rng(0).normal(0, 30, RATE).astype(np.int16)
+        for offset, chunk in paced_blocks(np.concatenate([speech, quiet])):
+            self.audio_pub.publish(self.AudioChunk(sample_rate=RATE, channels=1, samples=chunk.tolist()))
+            if offset < len(speech) <= offset + len(chunk):  # the speech's last block is out
                 with self.lock:
-                    self.heard_at[_plain(words)] = end_of_speech
-            time.sleep(max(0.0, start + (i + block) / RATE - time.monotonic()))
+                    self.heard_at[_plain(words)] = time.monotonic()
 
     def film(self, t: float) -> None:
         cv2 = self.cv2

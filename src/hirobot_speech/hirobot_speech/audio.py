@@ -4,6 +4,7 @@ an energy voice-activity detector that cuts a stream into utterances."""
 from __future__ import annotations
 
 import io
+import time
 import wave
 from dataclasses import dataclass
 
@@ -30,6 +31,15 @@ def with_white_noise(x: np.ndarray, snr_db: float, rng: np.random.Generator) -> 
     speech = x[np.abs(x) > 100].astype(np.float64)
     y = x + rng.normal(size=len(x)) * np.sqrt(np.mean(speech ** 2) / 10 ** (snr_db / 10))
     return np.clip(y, -32768, 32767).astype(np.int16)
+
+
+def paced_blocks(audio: np.ndarray, seconds: float = 0.1):
+    """Yield (offset, block) of ``seconds``-long blocks of 16 kHz audio at the pace of real time: each
+    block as its own time comes (the first at once), as a microphone or a speaker would."""
+    block, start = int(RATE * seconds), time.monotonic()
+    for offset in range(0, len(audio), block):
+        yield offset, audio[offset:offset + block]
+        time.sleep(max(0.0, start + (offset + block) / RATE - time.monotonic()))
 
 
 def to_mono16k(samples, rate: int, channels: int = 1) -> np.ndarray:

@@ -26,7 +26,7 @@ from hirobot_common import topics
 from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import AudioChunk, EpisodeStatus, Utterance
 
-from .audio import RATE, AudioError, VoiceActivityDetector, to_mono16k, write_wav
+from .audio import RATE, AudioError, VoiceActivityDetector, paced_blocks, to_mono16k, write_wav
 from .stt import expected_phrases, make_engine
 from .tts import make_engine as make_tts
 
@@ -165,17 +165,14 @@ class TextToSpeechNode(Node):
         if self.device is not None:
             self.device.stop()
             self.device.play(audio, RATE)
-        block = int(RATE * BLOCK_S)
-        start = time.monotonic()
-        for i in range(0, len(audio), block):
+        for _, chunk in paced_blocks(audio, BLOCK_S):
             if token != self.latest:  # a newer utterance took over
                 if self.device is not None:
                     self.device.stop()
                 return
-            msg = AudioChunk(sample_rate=RATE, channels=1, samples=audio[i:i + block].tolist())
+            msg = AudioChunk(sample_rate=RATE, channels=1, samples=chunk.tolist())
             msg.header.stamp = self.get_clock().now().to_msg()
             self.pub.publish(msg)
-            time.sleep(max(0.0, start + (i + block) / RATE - time.monotonic()))
 
 
 class MicrophoneNode(Node):

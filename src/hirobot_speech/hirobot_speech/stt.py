@@ -213,10 +213,11 @@ class WhisperEngine:
         result = self.model.model.generate(encoded, [self.start], beam_size=5, num_hypotheses=5,
                                            return_no_speech_prob=True, max_length=64)[0]
         free = [[t for t in seq if t < self.tokenizer.eot] for seq in result.sequences_ids]
-        free = [seq for seq in free if normalize(self.tokenizer.decode(seq))]
+        heard = {tuple(seq): normalize(self.tokenizer.decode(seq)) for seq in free}  # hypothesis -> its words
+        free = [seq for seq in free if heard[tuple(seq)]]
         if not free or result.no_speech_prob > self.max_no_speech:
             return "", 0.0
-        candidates = self._candidates(list(dict.fromkeys(normalize(self.tokenizer.decode(seq)) for seq in free)))
+        candidates = self._candidates(list(dict.fromkeys(heard[tuple(seq)] for seq in free)))
         # the free hypotheses are scored as Whisper wrote them (case, punctuation, digits): that is the
         # likelihood an expected phrase is compared with
         texts = [self.tokens[c] for c in candidates] + free
@@ -228,8 +229,7 @@ class WhisperEngine:
         scores = [float(np.mean(np.log(np.maximum(r.text_token_probs, 1e-9)))) for r in aligned]
         best = int(np.argmax(scores[:len(candidates)]))
         log_ratio = scores[best] - max(scores[len(candidates):])
-        spelling = max(difflib.SequenceMatcher(a=candidates[best], b=normalize(self.tokenizer.decode(seq))).ratio()
-                       for seq in free)
+        spelling = max(difflib.SequenceMatcher(a=candidates[best], b=heard[tuple(seq)]).ratio() for seq in free)
         evidence = log_ratio + self.spelling_weight * (spelling - 1.0) + self.confidence_offset
         return self.spoken[candidates[best]], float(1.0 / (1.0 + math.exp(-evidence)))
 

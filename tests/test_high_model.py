@@ -261,3 +261,41 @@ def test_image_dropout_hides_the_image_tokens_in_training_only_and_keeps_the_sce
     model.eval()
     _, mask, _ = model.embed_prefix(batch)
     assert mask[:, :n + 1].all()
+
+
+def test_the_joint_state_token_tells_a_held_object_from_none_and_an_unknown_state_is_left_out(tmp_path):
+    from hirobot_high.data import robot_state
+
+    model, cfg = make_model(state_dim=8)
+    turns = [["user", "clean the table"], ["command", SKILLS[0]]]
+    held, empty = np.zeros(7, np.float32), np.zeros(7, np.float32)
+    held[6], empty[6] = 0.7, 0.0  # the gripper closed on an object / open
+    # same image and words: only the gripper tells a pick done (put it away) from one under way
+    items = []
+    for state, command in ((held, SKILLS[2]), (empty, SKILLS[0])):
+        item = sample(cfg, turns, command, "", seed=0)
+        item["state"], item["state_known"] = robot_state(state, cfg.state_dim), True
+        items.append(item)
+    data = collate(items)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    for _ in range(150):
+        loss, _ = model(data)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    runner = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    image = (data["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    assert runner.decide(image, turns, state=held).command == SKILLS[2]
+    assert runner.decide(image, turns, state=empty).command == SKILLS[0]
+    # no state, or a NaN one: the token is masked, exactly as if the model had none to read
+    assert robot_state(np.array([np.nan] * 7), 8) is None and robot_state(None, 8) is None
+    assert runner.decide(image, turns, state=[np.nan] * 7).command in SKILLS
+    model.eval()
+    masked = {**data, "state_mask": torch.zeros(2, dtype=torch.bool)}
+    unknown = {k: v for k, v in data.items() if k not in ("state", "state_mask")}
+    (c1, _), (c2, _) = model.prefill(masked), model.prefill(unknown)
+    n = cfg.image_grid ** 2
+    assert all(torch.allclose(a[0][:, :, :n], b[0][:, :, :n], atol=1e-5) for a, b in zip(c1, c2))
+    with pytest.raises(ValueError, match="does not fit the model's state_dim"):
+        robot_state(np.zeros(16), 8)

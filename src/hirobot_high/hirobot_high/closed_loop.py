@@ -158,7 +158,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             command = turns[-1][1] if turns[-1][0] == "user" else command
         elif trigger or t - last_high >= HIGH_PERIOD_S:
             image = world.render(OVERVIEW_CAMERA[domain])
-            d = high.decide(image, turns, intent) if method == "oracle" else high.decide(image, turns)
+            d = high.decide(image, turns, intent) if method == "oracle" else high.decide(image, turns, state=world.state())
             lat.append(d.command_s)
             done = done_from_world(world)
             try:

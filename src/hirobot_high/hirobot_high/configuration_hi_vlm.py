@@ -25,6 +25,12 @@ class HiVLMConfig:
         gripper, where it goes), older ones as one token.
       max_turns: the most recent turns kept (the first user prompt is always kept).
       text_dim: MiniLM's width (384).
+      state_dim: the robot's joint state (hirobot_sim World.state: arm joints, gripper 0 open .. 1
+        closed, then the mobile base's x, y, yaw), zero-padded to this many values, enters as one
+        prefix token (0: none). The image cannot tell a pick under way from one done (is the object in
+        the gripper?) nor the grocery base at the shelf from one on its way: the joints can.
+      state_dropout: in training, the share of examples whose state token is hidden, so a missing
+        joint state (none received yet, a NaN) leaves a working model.
     Output
       vocab: the WordPiece ids the decoder can emit (a sub-vocabulary of MiniLM's, taken from the
         training targets: commands and utterances), stored with the checkpoint.
@@ -53,6 +59,8 @@ class HiVLMConfig:
     recent_commands: int = 2
     max_turns: int = 14
     text_dim: int = 384
+    state_dim: int = 0
+    state_dropout: float = 0.0
     vocab: tuple = ()
     max_command_tokens: int = 16
     max_utterance_tokens: int = 32

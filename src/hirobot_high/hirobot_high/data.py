@@ -185,13 +185,32 @@ def overview_frames(ep: Episode, indices, size: int) -> dict:
             for i in sorted(set(indices))}
 
 
+def frame_state(ep: Episode, frame: int) -> np.ndarray:
+    """(S,) the joint state when camera frame ``frame`` was taken."""
+    return ep.state[min(int(ep.image_steps[frame]), len(ep.state) - 1)]
+
+
+def robot_state(state, dim: int) -> torch.Tensor | None:
+    """A joint state (S,) -> (dim,) float, zero-padded (HiVLMConfig.state_dim); None when there is
+    none or it is not finite (the model then goes without: its state token is masked)."""
+    if state is None:
+        return None
+    x = torch.as_tensor(np.asarray(state, np.float32).reshape(-1))
+    if len(x) > dim:
+        raise ValueError(f"a {len(x)}-D joint state does not fit the model's state_dim {dim}")
+    if not torch.isfinite(x).all():
+        return None
+    return torch.nn.functional.pad(x, (0, dim - len(x)))
+
+
 def demo_conversations(demos, domains, size: int, generator: Generator, synthetic: bool = True,
                        evaluation: bool = False, episodes_per_domain: int = 0, seed: int = 0, labels=()):
-    """(examples, frames, scene targets, episodes) from a DemoDataset folder, one episode in memory at
-    a time; frames and targets are keyed by (episode name, frame index), targets only given ``labels``."""
+    """(examples, frames, scene targets, joint states, episodes) from a DemoDataset folder, one episode
+    in memory at a time; frames, targets and states are keyed by (episode name, frame index), targets
+    only given ``labels``."""
     from hirobot_sim.episodes import DemoDataset
 
-    examples, frames, scenes, count = [], {}, {}, 0
+    examples, frames, scenes, states, count = [], {}, {}, {}, 0
     for domain in domains:
         ds = DemoDataset(demos, domain=domain)
         n = min(len(ds), episodes_per_domain) if episodes_per_domain else len(ds)
@@ -199,12 +218,13 @@ def demo_conversations(demos, domains, size: int, generator: Generator, syntheti
             ep = ds.episode(i)
             exs = build_examples([ep], generator, evaluation=evaluation, synthetic=synthetic, seed=seed + count)
             frames.update(overview_frames(ep, [e.frame for e in exs], size))
+            states.update({(ep.name, e.frame): frame_state(ep, e.frame) for e in exs})
             if labels:
                 targets = scene_targets(ep, list(labels))
                 scenes.update({(ep.name, e.frame): targets[e.frame] for e in exs})
             examples += exs
             count += 1
-    return examples, frames, scenes, count
+    return examples, frames, scenes, states, count
 
 
 def image_tensor(image: np.ndarray, size: int) -> torch.Tensor:
@@ -269,12 +289,17 @@ def collate(items: list) -> dict:
     if "scene" in items[0]:
         out["scene"] = torch.stack([it["scene"] for it in items])
         out["scene_weight"] = torch.stack([it["scene_weight"] for it in items])
+    if "state" in items[0]:
+        out["state"] = torch.stack([it["state"] for it in items])
+        out["state_mask"] = torch.tensor([it["state_known"] for it in items])
     return out
 
 
 class Conversations(torch.utils.data.Dataset):
-    def __init__(self, examples: list[Example], frames: dict, cfg: HiVLMConfig, scenes: dict | None = None):
+    def __init__(self, examples: list[Example], frames: dict, cfg: HiVLMConfig, scenes: dict | None = None,
+                 states: dict | None = None):
         self.examples, self.frames, self.cfg, self.scenes = examples, frames, cfg, scenes or {}
+        self.states = states or {}
         self.index = {tok: i for i, tok in enumerate(cfg.vocab)}
 
     def __len__(self) -> int:
@@ -288,4 +313,8 @@ class Conversations(torch.utils.data.Dataset):
         if self.scenes:
             target, weight = self.scenes[(ex.episode, ex.frame)]
             item["scene"], item["scene_weight"] = torch.from_numpy(target), torch.from_numpy(weight)
+        if self.cfg.state_dim:
+            state = robot_state(self.states.get((ex.episode, ex.frame)), self.cfg.state_dim)
+            item["state_known"] = state is not None
+            item["state"] = state if state is not None else torch.zeros(self.cfg.state_dim)
         return item

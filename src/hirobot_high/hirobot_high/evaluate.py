@@ -5,7 +5,8 @@ Two test sets, both on held-out demo episodes (seeds 1000+, layouts never traine
   synthetic    p_gen conversations in the held-out phrasing family ("casual"), at held-out demo frames
   handwritten  tests/data/handwritten_interactions.jsonl: 105 prompts and interjections written by
                hand, unlike the generator's templates; the conversation is played turn by turn with
-               the policy's own answers, as the node would.
+               the policy's own answers, as the node would: the prompt answered at the episode's
+               start, the commands done since in the history, then each later interjection.
 
   python -m hirobot_high.evaluate --checkpoint checkpoints/high --demos demos_heldout [--method zero_shot]
 """
@@ -25,7 +26,7 @@ from hirobot_sim.expert import plan
 from hirobot_sim.scene import DOMAINS, sample_layout
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
-from .data import MARGIN_STEPS, build_examples, domain_skills
+from .data import MARGIN_STEPS, build_examples, domain_skills, frame_state
 from .intent import acceptable_commands
 from .pgen import Generator
 
@@ -70,7 +71,7 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         ep = ds.episode(i)
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
-            d = policy.decide(images[ex.frame], ex.turns)
+            d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame))
             rows.append({"scenario": ex.scenario, "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
                          "episode": ep.name, "frame": ex.frame})
@@ -93,15 +94,19 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
         segs = planned_segments(ep)
         k = min(item["done"], len(segs) - 1)
         done = [s["label"] for s in segs[:k]]
-        image = ep.images[OVERVIEW_CAMERA[domain]][frame_in(ep, segs[k])]
+        frames = ep.images[OVERVIEW_CAMERA[domain]]
+        start, now = frame_in(ep, segs[0]), frame_in(ep, segs[k])
+        # the prompt is answered at the start; k commands later the node reruns with them in its history
         turns = [["user", item["said"][0]]]
-        d = policy.decide(image, turns)
+        d = policy.decide(frames[start], turns, state=frame_state(ep, start))
         if d.utterance:
             turns.append(["robot", d.utterance])
         turns += [["command", c] for c in done]
+        if done and len(item["said"]) == 1:
+            d = policy.decide(frames[now], turns, state=frame_state(ep, now))
         for words in item["said"][1:]:
             turns.append(["user", words])
-            d = policy.decide(image, turns)
+            d = policy.decide(frames[now], turns, state=frame_state(ep, now))
             if d.utterance:
                 turns.append(["robot", d.utterance])
             turns.append(["command", d.command])

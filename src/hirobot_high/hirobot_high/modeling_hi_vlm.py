@@ -1,7 +1,8 @@
 """The high-level policy: a small prefix-LM vision-language model.
 
 Prefix (bidirectional): image tokens of the overview camera (with a grounding head, one more token: its
-probabilities of what is still to be picked), then the conversation: each user turn as
+probabilities of what is still to be picked; with cfg.state_dim, one token of the robot's joint state),
+then the conversation: each user turn as
 its contextual all-MiniLM-L6-v2 token features (frozen, pretrained: the language knowledge), each robot
 utterance and each issued command as one MiniLM sentence embedding, all tagged with their role and how
 many turns ago they happened. Suffix (causal): the answer
@@ -99,6 +100,8 @@ class HiVLM(nn.Module):
       suffix      (B, L) long                       answer token indices into cfg.vocab (training)
       suffix_mask (B, L) bool
       scene, scene_weight (B, K) float              optional grounding targets (see HiVLMConfig.scene_labels)
+      state       (B, cfg.state_dim) float          optional joint state, zero-padded (HiVLMConfig.state_dim)
+      state_mask  (B,) bool                         optional: False where the state is unknown
     """
 
     def __init__(self, cfg: HiVLMConfig, word_vectors: torch.Tensor | None = None):
@@ -124,6 +127,7 @@ class HiVLM(nn.Module):
         self.register_buffer("vocab_ids", torch.tensor(cfg.vocab, dtype=torch.long))
         self.scene_head = SceneHead(cfg) if cfg.scene_labels else None
         self.scene_in = nn.Linear(len(cfg.scene_labels), d) if cfg.scene_labels else None
+        self.state_in = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d)) if cfg.state_dim else None
         if cfg.freeze_vision:  # pretrained (vision_pretrain.py): keep what it learned to see
             self.image_encoder.requires_grad_(False)
             if self.scene_head is not None:
@@ -151,8 +155,20 @@ class HiVLM(nn.Module):
         if self.training and self.cfg.image_dropout and self.scene_head is not None:
             hidden = torch.rand(img.shape[0], device=img.device) < self.cfg.image_dropout
             seen[:, :self.cfg.image_grid ** 2] &= ~hidden[:, None]
-        mask = torch.cat([seen, batch["ctx_mask"]], dim=1)
-        return torch.cat([img, ctx], dim=1), mask, scene
+        tokens, masks = [img], [seen]
+        if self.state_in is not None:
+            b = img.shape[0]
+            state = batch.get("state")
+            if state is None:
+                state, known = img.new_zeros(b, self.cfg.state_dim), torch.zeros(b, dtype=torch.bool, device=img.device)
+            else:
+                known = batch.get("state_mask", torch.ones(b, dtype=torch.bool, device=img.device))
+            if self.training and self.cfg.state_dropout:
+                known = known & (torch.rand(b, device=img.device) >= self.cfg.state_dropout)
+            tokens.append(self.state_in(state)[:, None] + self.segment[0])
+            masks.append(known[:, None])
+        mask = torch.cat(masks + [batch["ctx_mask"]], dim=1)
+        return torch.cat(tokens + [ctx], dim=1), mask, scene
 
     def embed_answer(self, tokens: torch.Tensor, start: int = 0) -> torch.Tensor:
         """tokens (B, L) indices into the sub-vocabulary -> (B, L, D)."""

@@ -1,7 +1,8 @@
 """The high-level node: overview camera + the user's words -> Command (and Utterance) for the low level.
 
-Subscribes /hirobot/camera/<overview>/image_raw, /hirobot/prompt and /hirobot/interjection (std_msgs/
-String). Reruns every ``period`` seconds and at once when the user says something; if an inference is
+Subscribes /hirobot/camera/<overview>/image_raw, /hirobot/joint_states (for a checkpoint that takes the
+robot's state: is something in the gripper, where is the base), /hirobot/prompt and
+/hirobot/interjection (std_msgs/String). Reruns every ``period`` seconds and at once when the user says something; if an inference is
 running then, the next one starts as soon as it ends, with the newest conversation (requests do not
 queue up). Publishes /hirobot/command as soon as the command is decoded, then the robot's words on
 /hirobot/utterance (the low level never sees them). The conversation (the user's words, the robot's
@@ -21,7 +22,7 @@ import time
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
 from hirobot_common import topics
@@ -67,6 +68,7 @@ class HighLevelNode(Node):
         self.max_image_age = float(p("max_image_age").value)
         self.camera = OVERVIEW_CAMERA[self.domain]
         self.image: tuple[float, object, np.ndarray] | None = None   # (received, stamp, rgb)
+        self.joints: tuple[float, np.ndarray] | None = None          # (received, positions)
         self.turns: list[list[str]] = []
         self.pending: tuple[int, str] | None = None                   # the trigger not yet acted on
         self.seq = 0
@@ -76,6 +78,8 @@ class HighLevelNode(Node):
         self.stop = threading.Event()
         self._throttle = Throttle()
         safe_subscription(self, Image, topics.camera(self.camera), self.on_image,
+                          QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT))
+        safe_subscription(self, JointState, topics.JOINT_STATES, self.on_joints,
                           QoSProfile(depth=2, reliability=ReliabilityPolicy.BEST_EFFORT))
         for topic, trigger in ((topics.PROMPT, Command.TRIGGER_PROMPT), (topics.INTERJECTION, Command.TRIGGER_INTERJECTION)):
             safe_subscription(self, String, topic, lambda m, t=trigger: self.on_user(m, t), 10,
@@ -95,6 +99,15 @@ class HighLevelNode(Node):
             return
         img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
         self.image = (time.monotonic(), msg.header.stamp, img[..., ::-1] if msg.encoding == "bgr8" else img)
+
+    def on_joints(self, msg: JointState) -> None:
+        position = np.asarray(msg.position, np.float32)
+        if not np.isfinite(position).all():
+            if self._throttle.ready("joints"):
+                self.get_logger().warning("ignored a joint state with NaN/inf positions: deciding without the state")
+            self.joints = None
+            return
+        self.joints = (time.monotonic(), position)
 
     def on_user(self, msg: String, trigger: int) -> None:
         try:
@@ -138,6 +151,8 @@ class HighLevelNode(Node):
                 self.pending = self.pending or ((trigger, user_text) if user_text else None)
             return
         _, stamp, image = self.image
+        joints = self.joints
+        state = joints[1] if joints is not None and time.monotonic() - joints[0] <= self.max_image_age else None
 
         def publish(skill: str) -> None:  # as soon as the command is decoded: the utterance can wait
             self.seq += 1
@@ -145,7 +160,7 @@ class HighLevelNode(Node):
             cmd.stamp = stamp
             self.command_pub.publish(cmd)
 
-        decision = self.policy.decide(image, turns, on_command=publish)
+        decision = self.policy.decide(image, turns, on_command=publish, state=state)
         # the robot answers user words once; a periodic rerun only updates the command (the model may
         # still emit an answer there, e.g. "Ok, continuing." again: it is not said twice)
         if trigger == Command.TRIGGER_PERIODIC:

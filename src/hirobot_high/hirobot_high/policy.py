@@ -19,7 +19,7 @@ import torch
 from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import HiVLMConfig
-from .data import encode_turns, image_tensor, token_ids, unintelligible
+from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import CLARIFY
 
@@ -121,14 +121,19 @@ class HighLevelRunner:
         from .data import encoder
         self.tokenizer = encoder().tokenizer
 
-    def decide(self, image, turns: list, on_command=None) -> Decision:
-        """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first.
+    def decide(self, image, turns: list, on_command=None, state=None) -> Decision:
+        """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
+        ``state``: the robot's joint state (World.state layout), used when the model takes it
+        (HiVLMConfig.state_dim; None or not finite: decided without it).
         ``on_command(label)`` is called as soon as the command is decoded, before the utterance."""
         t0 = time.perf_counter()
         item = encode_turns(turns, self.cfg)
         batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
                  "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
                  "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
+        joints = robot_state(state, self.cfg.state_dim) if self.cfg.state_dim else None
+        if joints is not None:
+            batch["state"] = joints[None]
         cache, mask, scene = self.model.prefill(batch, with_scene=True)
         t_prefill = time.perf_counter() - t0
         trie = self._afforded_trie(scene[0], turns) if self.affordances else self.trie

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
         for field in ("image_size", "image_grid", "d_model"):  # what the pretrained encoder was made for
             overrides.setdefault(field, getattr(vision.cfg, field))
     size = overrides.get("image_size", HiVLMConfig.image_size)
-    examples, frames, scenes, n_episodes = demo_conversations(
+    examples, frames, scenes, states, n_episodes = demo_conversations(
         args.demos, domains, size, Generator(seed=args.seed), synthetic=not args.no_synthetic,
         episodes_per_domain=args.episodes, seed=args.seed, labels=grounding if args.grounding else [])
     if not examples:
@@ -74,14 +74,17 @@ def main(argv=None) -> int:
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
     texts += [s for labels in skills.values() for s in labels]
     vocab = build_vocab(texts)
+    if args.init:  # keep the warm start's answer vocabulary, so its output layer stays aligned
+        init_vocab = json.loads((pathlib.Path(args.init) / "config.json").read_text())["config"]["vocab"]
+        missing = sorted(set(vocab) - set(init_vocab))
+        if missing:
+            raise SystemExit(f"--init {args.init}: this data's answers need {len(missing)} WordPiece token(s) its "
+                             f"vocabulary lacks ({encoder().tokenizer.decode(missing[:10])!r}): train without --init")
+        vocab = list(init_vocab)
     cfg = HiVLMConfig(vocab=vocab, scene_labels=grounding, **overrides)
     word_vectors = encoder().word.weight[torch.tensor(vocab)].detach()
     model = HiVLM(cfg, word_vectors)
     if args.init and not (pathlib.Path(args.out) / "train_state.pt").is_file():
-        init_vocab = json.loads((pathlib.Path(args.init) / "config.json").read_text())["config"]["vocab"]
-        if list(init_vocab) != list(vocab):
-            raise SystemExit(f"--init {args.init}: its answer vocabulary differs from this data's "
-                             f"({len(init_vocab)} vs {len(vocab)} tokens): train on the same demos and --seed")
         new = warm_start(model, args.init, skip=VISION_PARTS if vision else ())
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     if vision and not (pathlib.Path(args.out) / "train_state.pt").is_file():
@@ -93,7 +96,7 @@ def main(argv=None) -> int:
                              f"(image_size, image_grid, d_model): {str(exc)[:300]}") from None
         print(f"image encoder and grounding head from {args.vision}"
               f"{' (trained on)' if args.grounding else ' (frozen)'}", file=sys.stderr)
-    data = Conversations(examples, frames, cfg, scenes)
+    data = Conversations(examples, frames, cfg, scenes, states)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
         print(f"{n_episodes} episodes, {len(examples)} conversations, vocabulary {len(vocab)}, "

@@ -93,15 +93,12 @@ def bigram_arpa(sentences: list[str], discount: float = 0.5) -> str:
     return "\n".join(lines + ["", "\\end\\", ""])
 
 
-@functools.lru_cache(maxsize=1)
 def _dictionary() -> str:
-    """The shipped CMU dictionary plus EXTRA_PRONUNCIATIONS, written once per process."""
+    """The shipped CMU dictionary plus EXTRA_PRONUNCIATIONS."""
     import pocketsphinx
 
     base = pathlib.Path(pocketsphinx.get_model_path()) / "en-us" / "cmudict-en-us.dict"
-    path = pathlib.Path(tempfile.mkdtemp(prefix="hirobot_stt_")) / "words.dict"
-    path.write_text(base.read_text() + "".join(f"{w} {p}\n" for w, p in EXTRA_PRONUNCIATIONS.items()))
-    return str(path)
+    return base.read_text() + "".join(f"{w} {p}\n" for w, p in EXTRA_PRONUNCIATIONS.items())
 
 
 class PocketSphinxEngine:
@@ -112,12 +109,15 @@ class PocketSphinxEngine:
 
         self.phrases = phrases or expected_phrases()
         self.spoken = {normalize(p): p for p in self.phrases if normalize(p)}
-        work = pathlib.Path(tempfile.mkdtemp(prefix="hirobot_stt_"))
-        (work / "phrases.arpa").write_text(bigram_arpa(list(self.spoken)))
-        (work / "phrases.jsgf").write_text("#JSGF V1.0;\ngrammar robot;\npublic <utterance> = "
-                                           + " | ".join(f"( {s} )" for s in self.spoken) + ";\n")
-        self.grammar = Decoder(jsgf=str(work / "phrases.jsgf"), dict=_dictionary(), samprate=RATE, loglevel="FATAL")
-        self.free = Decoder(lm=str(work / "phrases.arpa"), dict=_dictionary(), samprate=RATE, loglevel="FATAL")
+        with tempfile.TemporaryDirectory(prefix="hirobot_stt_") as tmp:  # the decoders load the files now
+            work = pathlib.Path(tmp)
+            (work / "words.dict").write_text(_dictionary())
+            (work / "phrases.arpa").write_text(bigram_arpa(list(self.spoken)))
+            (work / "phrases.jsgf").write_text("#JSGF V1.0;\ngrammar robot;\npublic <utterance> = "
+                                               + " | ".join(f"( {s} )" for s in self.spoken) + ";\n")
+            words = str(work / "words.dict")
+            self.grammar = Decoder(jsgf=str(work / "phrases.jsgf"), dict=words, samprate=RATE, loglevel="FATAL")
+            self.free = Decoder(lm=str(work / "phrases.arpa"), dict=words, samprate=RATE, loglevel="FATAL")
         self.rng = np.random.default_rng(0)
 
     def _decode(self, decoder, audio: np.ndarray) -> str:

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 from hirobot_sim.scene import Layout
 
-from .intent import IntentError, acceptable_commands, held_object, remaining_steps, apply_intent
+from .intent import IntentError, acceptable_commands, apply_intent, held_object, remaining_steps, select
 
 SCENARIOS = ("task_prompt", "implicit_request", "specific_constraint", "multi_stage", "negative_task",
              "situated_correction", "addition", "stop", "pause", "continue", "unclear")
@@ -51,78 +51,149 @@ class Example:
 # --- the lexicon: {intent key: {family: [phrasings]}} -----------------------------------------------
 PROMPTS = {
     "table_bussing": {
-        "bus_all": {"plain": ["bus the table", "clean up the table", "clear the table"],
-                    "polite": ["could you clean up this table for me?", "would you mind clearing the table, please?"],
+        "bus_all": {"plain": ["bus the table", "clean up the table", "clear the table", "put everything away",
+                              "clean everything off the table", "bus everything on the table", "clear it all away",
+                              "remove everything from the table", "empty the table"],
+                    "polite": ["could you clean up this table for me?", "would you mind clearing the table, please?",
+                               "please clear everything away", "can you bus this whole table?",
+                               "I'd appreciate it if you cleaned the table"],
                     "casual": ["tidy all this up", "get rid of everything on the table"]},
-        "only_trash": {"plain": ["clean up only the trash", "throw away the trash", "just the trash"],
-                       "polite": ["could you throw out the garbage but leave the dishes?"],
+        "only_trash": {"plain": ["clean up only the trash", "throw away the trash", "just the trash",
+                                 "throw out the garbage and nothing else", "only throw away the rubbish",
+                                 "put the trash in the bin, leave the dishes", "get rid of the waste only",
+                                 "bin the garbage but not the dishes", "clear away the disposable stuff"],
+                       "polite": ["could you throw out the garbage but leave the dishes?",
+                                  "please only take care of the trash", "would you throw away just the rubbish?",
+                                  "can you clear the trash and leave the reusable things?"],
                        "casual": ["bin the rubbish, keep the dishes", "toss the junk only"]},
-        "only_dishes": {"plain": ["put away only the dishes", "bus the dishes and utensils"],
-                        "polite": ["can you put the dishes in the box and leave the trash?"],
+        "only_dishes": {"plain": ["put away only the dishes", "bus the dishes and utensils",
+                                  "put the dishes in the bussing box, nothing else", "only the dishware",
+                                  "collect the dishes and cutlery", "take the reusable things, leave the trash",
+                                  "put away the plates, bowls, cups and utensils only"],
+                        "polite": ["can you put the dishes in the box and leave the trash?",
+                                   "please collect only the dishes", "would you bus the dishes but not the garbage?"],
                         "casual": ["just grab the dishes", "dishes only, leave the trash"]},
-        "color:yellowish": {"plain": ["bus all the yellowish things", "clean up the yellow things"],
-                            "polite": ["could you put away everything that is yellowish?"], "casual": ["yellow stuff only"]},
-        "color:white": {"plain": ["bus all the white things", "clean up the white things"],
-                        "polite": ["could you clear away the white items?"], "casual": ["white stuff only"]},
-        "color:reddish": {"plain": ["bus all the reddish things", "clean up the red things"],
-                          "polite": ["could you put away everything reddish?"], "casual": ["red stuff only"]},
-        "stages:trash,dishes": {"plain": ["first throw away the trash, then put away the dishes"],
-                                "polite": ["could you do the trash first and the dishes after?"],
+        "color:yellowish": {"plain": ["bus all the yellowish things", "clean up the yellow things",
+                                      "put away everything yellow", "only the yellow objects"],
+                            "polite": ["could you put away everything that is yellowish?",
+                                       "please clear the yellow items"], "casual": ["yellow stuff only"]},
+        "color:white": {"plain": ["bus all the white things", "clean up the white things", "put away everything white",
+                                  "only the white objects"],
+                        "polite": ["could you clear away the white items?", "please take the white things away"],
+                        "casual": ["white stuff only"]},
+        "color:reddish": {"plain": ["bus all the reddish things", "clean up the red things", "put away everything red",
+                                    "clear the red and pink objects"],
+                          "polite": ["could you put away everything reddish?", "please clear the red items"],
+                          "casual": ["red stuff only"]},
+        "stages:trash,dishes": {"plain": ["first throw away the trash, then put away the dishes",
+                                          "trash first and then the dishes", "start with the garbage, then the dishes"],
+                                "polite": ["could you do the trash first and the dishes after?",
+                                           "please throw out the trash before you bus the dishes"],
                                 "casual": ["trash first, dishes after"]},
-        "stages:dishes,trash": {"plain": ["first put away the dishes, then throw away the trash"],
-                                "polite": ["could you do the dishes first and then the trash?"],
+        "stages:dishes,trash": {"plain": ["first put away the dishes, then throw away the trash",
+                                          "dishes first and then the trash", "start with the dishes, then the garbage"],
+                                "polite": ["could you do the dishes first and then the trash?",
+                                           "please bus the dishes before you throw out the trash"],
                                 "casual": ["dishes first, then the junk"]},
     },
     "sandwich": {
-        "vegetarian": {"plain": ["make me a vegetarian sandwich", "a veggie sandwich"],
-                       "polite": ["could you make me a sandwich? I'm vegetarian"], "casual": ["I don't eat meat, make me a sandwich"]},
-        "ham_and_cheese": {"plain": ["make a ham and cheese sandwich"], "polite": ["could I get a ham and cheese sandwich?"],
+        "vegetarian": {"plain": ["make me a vegetarian sandwich", "a veggie sandwich", "make a sandwich with no meat",
+                                 "a meatless sandwich", "make a sandwich without any meat"],
+                       "polite": ["could you make me a sandwich? I'm vegetarian", "please make me a vegetarian sandwich",
+                                  "I'd like a sandwich without meat, please"],
+                       "casual": ["I don't eat meat, make me a sandwich"]},
+        "ham_and_cheese": {"plain": ["make a ham and cheese sandwich", "a ham and cheese sandwich",
+                                     "make me a sandwich with ham and cheese"],
+                           "polite": ["could I get a ham and cheese sandwich?", "please make a sandwich with ham and cheese"],
                            "casual": ["ham and cheese, thanks"]},
-        "meat_lover": {"plain": ["make a sandwich with all the meat"], "polite": ["can you make me a meaty sandwich?"],
+        "meat_lover": {"plain": ["make a sandwich with all the meat", "a sandwich with every meat",
+                                 "make me a meat sandwich", "put all the meats on a sandwich"],
+                       "polite": ["can you make me a meaty sandwich?", "please make a sandwich with lots of meat"],
                        "casual": ["load it up with meat"]},
-        "everything": {"plain": ["make a sandwich with everything"], "polite": ["could you put everything on my sandwich?"],
+        "everything": {"plain": ["make a sandwich with everything", "put every ingredient on the sandwich",
+                                 "a sandwich with all the ingredients"],
+                       "polite": ["could you put everything on my sandwich?", "please use all the ingredients"],
                        "casual": ["the works"]},
-        "no:cheese": {"plain": ["make me a sandwich, I'm lactose intolerant", "make a sandwich without cheese"],
-                      "polite": ["can you make a sandwich without dairy?"], "casual": ["no cheese for me"]},
-        "no:tomato": {"plain": ["make me a sandwich without tomato"], "polite": ["could you leave the tomato off my sandwich?"],
+        "no:cheese": {"plain": ["make me a sandwich, I'm lactose intolerant", "make a sandwich without cheese",
+                                "a sandwich with no cheese", "make me a dairy-free sandwich"],
+                      "polite": ["can you make a sandwich without dairy?", "please leave the cheese off my sandwich"],
+                      "casual": ["no cheese for me"]},
+        "no:tomato": {"plain": ["make me a sandwich without tomato", "a sandwich with no tomato",
+                                "make a sandwich but leave out the tomato"],
+                      "polite": ["could you leave the tomato off my sandwich?", "please make it without tomatoes"],
                       "casual": ["hold the tomato"]},
-        "no:pickles": {"plain": ["make me a sandwich, I'm allergic to pickles"], "polite": ["no pickles please, I'm allergic"],
+        "no:pickles": {"plain": ["make me a sandwich, I'm allergic to pickles", "a sandwich with no pickles",
+                                 "make a sandwich without pickles"],
+                       "polite": ["no pickles please, I'm allergic", "could you make it without the pickles?"],
                        "casual": ["skip the pickles"]},
     },
     "grocery": {
-        "sweet:1": {"plain": ["get me something sweet"], "polite": ["could you grab me a sweet snack?"],
+        "sweet:1": {"plain": ["get me something sweet", "bring me a sweet snack", "I want a treat",
+                              "get me one sugary snack", "I have a sweet tooth"],
+                    "polite": ["could you grab me a sweet snack?", "please bring me something with sugar in it"],
                     "casual": ["I want something sugary"]},
-        "sweet:2": {"plain": ["get me two sweet things"], "polite": ["could you pick two sweets for me?"],
+        "sweet:2": {"plain": ["get me two sweet things", "bring me two sweet snacks", "two sugary things please",
+                              "I want two treats"],
+                    "polite": ["could you pick two sweets for me?", "please get me a pair of sweet snacks"],
                     "casual": ["grab a couple of sweets"]},
-        "drinks": {"plain": ["get all the drinks"], "polite": ["could you get me all the drinks?"],
+        "drinks": {"plain": ["get all the drinks", "bring me every drink", "get me all the beverages",
+                             "I'm thirsty, get the drinks", "pick up every beverage on the shelf"],
+                   "polite": ["could you get me all the drinks?", "please bring me all the beverages"],
                    "casual": ["grab every drink"]},
-        "salty_and_sweet": {"plain": ["get me something salty and something sweet"],
-                            "polite": ["could you pick one salty and one sweet snack?"], "casual": ["sweet and salty, please"]},
-        "everything": {"plain": ["get one of everything"], "polite": ["could you get me one of each item?"],
+        "salty_and_sweet": {"plain": ["get me something salty and something sweet", "one salty snack and one sweet one",
+                                      "bring me a savory snack and a sweet snack"],
+                            "polite": ["could you pick one salty and one sweet snack?",
+                                       "please get me a salty thing and a sugary thing"],
+                            "casual": ["sweet and salty, please"]},
+        "everything": {"plain": ["get one of everything", "bring me one of each item", "get every item on the shelf",
+                                 "take one of each thing"],
+                       "polite": ["could you get me one of each item?", "please get one of every item"],
                        "casual": ["grab it all"]},
-        "items:{item}": {"plain": ["get me the {item}", "I want the {item}"], "polite": ["could you bring me the {item}?"],
+        "items:{item}": {"plain": ["get me the {item}", "I want the {item}", "bring me the {item}", "I'd like some {item}",
+                                   "pick up the {item} for me", "I need the {item}"],
+                         "polite": ["could you bring me the {item}?", "please get me the {item}",
+                                    "would you fetch the {item}, please?"],
                          "casual": ["{item} please"]},
     },
 }
 CONSTRAINTS = {  # specific constraints as interjections: words -> the selector they rule out
-    "dairy": {"plain": ["actually I'm lactose intolerant"], "polite": ["sorry, could you keep it dairy free?"],
+    "dairy": {"plain": ["actually I'm lactose intolerant", "no dairy please", "I can't have dairy"],
+              "polite": ["sorry, could you keep it dairy free?", "please don't use anything with milk in it"],
               "casual": ["oh wait, no dairy"]},
-    "meat": {"plain": ["actually I'm vegetarian"], "polite": ["could you leave out the meat?"], "casual": ["no meat after all"]},
-    "pork": {"plain": ["I don't eat pork"], "polite": ["please leave out the pork"], "casual": ["no pork for me"]},
+    "meat": {"plain": ["actually I'm vegetarian", "no meat please", "I don't eat meat"],
+             "polite": ["could you leave out the meat?", "please keep it vegetarian"], "casual": ["no meat after all"]},
+    "pork": {"plain": ["I don't eat pork", "no pork please", "nothing made from pork"],
+             "polite": ["please leave out the pork", "could you skip anything with pork?"], "casual": ["no pork for me"]},
 }
-NEGATIVE = {"plain": ["don't touch the {thing}", "leave the {thing} alone", "do not take the {thing}"],
-            "polite": ["please don't take the {thing}", "could you leave the {thing} where it is?"],
+NEGATIVE = {"plain": ["don't touch the {thing}", "leave the {thing} alone", "do not take the {thing}",
+                      "keep the {thing} where it is", "leave the {thing}", "don't pick up the {thing}",
+                      "not the {thing} please", "I want to keep the {thing}", "forget about the {thing}"],
+            "polite": ["please don't take the {thing}", "could you leave the {thing} where it is?",
+                       "would you skip the {thing}, please?", "please leave the {thing} there"],
             "casual": ["not the {thing}", "skip the {thing}"]}
-ADDITION = {"plain": ["I also want the {thing}", "add the {thing} too", "also the {thing}"],
-            "polite": ["could you also get the {thing}?", "could you add the {thing} as well?"],
+ADDITION = {"plain": ["I also want the {thing}", "add the {thing} too", "also the {thing}", "and the {thing} as well",
+                      "take the {thing} too", "get the {thing} as well", "include the {thing}",
+                      "the {thing} too please"],
+            "polite": ["could you also get the {thing}?", "could you add the {thing} as well?",
+                       "please also take the {thing}", "would you get the {thing} too?"],
             "casual": ["oh and the {thing}", "{thing} too"]}
-CORRECTION = {"plain": ["that's not trash", "that is a dish, not trash"], "polite": ["sorry, that one isn't trash"],
+CORRECTION = {"plain": ["that's not trash", "that is a dish, not trash", "that one is not garbage",
+                        "no, that goes in the bussing box", "don't throw that away, it's a dish"],
+              "polite": ["sorry, that one isn't trash", "please don't throw that one away, it's reusable"],
               "casual": ["nope, that's not garbage"]}
-STOP = {"plain": ["that's all, no more", "stop, that's enough", "leave the rest"],
-        "polite": ["thank you, that's all I need"], "casual": ["ok we're done", "nah, that's plenty"]}
-PAUSE = {"plain": ["wait", "hold on", "stop for a moment"], "polite": ["could you wait a second?"],
+STOP = {"plain": ["that's all, no more", "stop, that's enough", "leave the rest", "that's enough now",
+                  "you can stop now", "we're finished", "no more, thanks", "that will be all",
+                  "I'm done, stop here", "enough for today"],
+        "polite": ["thank you, that's all I need", "thanks, you can stop there", "that's plenty, thank you",
+                   "please stop, I have what I need"],
+        "casual": ["ok we're done", "nah, that's plenty"]}
+PAUSE = {"plain": ["wait", "hold on", "stop for a moment", "pause", "stop for now",
+                   "freeze", "hold it", "just a second", "one second"],
+         "polite": ["could you wait a second?", "please pause for a moment", "can you hold on for a bit?"],
          "casual": ["hang on"]}
-CONTINUE = {"plain": ["ok, continue", "go on", "you can continue"], "polite": ["thanks, please carry on"],
+CONTINUE = {"plain": ["ok, continue", "go on", "you can continue", "carry on", "resume", "continue please",
+                      "ok, keep working", "you may go on", "go ahead now", "all right, continue"],
+            "polite": ["thanks, please carry on", "please continue", "you can go on now, thank you"],
             "casual": ["keep going", "alright, go ahead"]}
 UNCLEAR = {"plain": ["", "asdf qwerty", "um", "bla bla bla"], "polite": ["¿puedes ayudarme?", "kannst du das machen?"],
            "casual": ["zzzz", "hmm mmm"]}
@@ -147,7 +218,26 @@ def confirm_prompt(base: str) -> str:
     return f"Sure, I'll {CONFIRM_GOAL.get(base, 'do that')}."
 
 
-def _thing(layout: Layout, obj_id: str, rng: random.Random) -> str:
+ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
+
+
+def _alias(layout: Layout, obj_id: str, rng: random.Random, evaluation: bool) -> str | None:
+    """In training, now and then one of the catalog's other words for an object ("crisps") that names
+    it alone. The held-out words never use one, so the synthetic test set stays the one earlier models
+    were measured on."""
+    aliases = layout.object(obj_id).kind_info.aliases
+    if evaluation or not aliases or rng.random() >= ALIAS_SHARE:
+        return None
+    alias = rng.choice(aliases)
+    return alias if select(layout, alias) == [obj_id] else None
+
+
+def _thing(layout: Layout, obj_id: str, rng: random.Random, evaluation: bool = False) -> str:
+    """How the user names an object: its kind, with its color where the kind is not unique (or at
+    random on the table), or an alias (_alias)."""
+    alias = _alias(layout, obj_id, rng, evaluation)
+    if alias:
+        return alias
     o = layout.object(obj_id)
     same_kind = sum(p.kind == o.kind for p in layout.objects)
     return f"{o.color} {o.kind}" if same_kind > 1 or (layout.domain == "table_bussing" and rng.random() < 0.5) else o.kind
@@ -210,7 +300,10 @@ class Generator:
         if not bases:
             return []
         base = rng.choice(bases)
-        fam, text = self._say(PROMPTS[layout.domain][self._key(layout, base)], evaluation, item=base[6:])
+        item = base[6:]
+        if base.startswith("items:"):
+            item = _alias(layout, select(layout, item)[0], rng, evaluation) or item
+        fam, text = self._say(PROMPTS[layout.domain][self._key(layout, base)], evaluation, item=item)
         intent = {"base": base, "ops": []}
         scenario = scenario_of_prompt(layout.domain, base)
         history = [("user", text)]
@@ -262,7 +355,7 @@ class Generator:
         if not left:
             return None
         obj = self.rng.choice(left)
-        thing = _thing(layout, obj, self.rng)
+        thing = _thing(layout, obj, self.rng, evaluation)
         fam, words = self._say(NEGATIVE, evaluation, thing=thing)
         return None, words, _op(intent, "without", thing), "negative_task", "confirmation", f"Ok, I'll leave the {thing}.", fam
 
@@ -281,7 +374,7 @@ class Generator:
         if not others:
             return None
         obj = self.rng.choice(others)
-        thing = _thing(layout, obj, self.rng)
+        thing = _thing(layout, obj, self.rng, evaluation)
         fam, words = self._say(ADDITION, evaluation, thing=thing)
         return None, words, _op(intent, "add", thing), "addition", "confirmation", f"Ok, I'll get the {thing} too.", fam
 

@@ -99,8 +99,9 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
 
 
 class HighLevelRunner:
-    """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one;
-    measured in the README: it is what makes the pretrained eyes count)."""
+    """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
+    in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
+    well; README: it is what makes the pretrained eyes count)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5):
@@ -115,7 +116,8 @@ class HighLevelRunner:
         self.skills = skills
         self.index = {tok: i for i, tok in enumerate(self.cfg.vocab)}
         self.trie = SkillTrie(skills, self.index)
-        self.affordances = affordances and self.model.scene_head is not None
+        self.affordances = (affordances and self.model.scene_head is not None
+                            and domain in self.meta.get("affordance_domains", [domain]))
         self.affordance_threshold = affordance_threshold
         self._tries: dict = {}
         from .data import encoder

@@ -47,6 +47,9 @@ def main(argv=None) -> int:
                     help="train the grounding head with the VLM on the demos' skill histories (HiVLMConfig.scene_labels)")
     ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init; "
                                    "with --vision, all but the image encoder and head)")
+    ap.add_argument("--affordance-domains", help="domains whose commands the grounding head may constrain at run "
+                                                "time (comma-separated; default: all): leave out one where the head "
+                                                "sees held-out demo frames poorly (hirobot_high.evaluate's grounding)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -71,6 +74,7 @@ def main(argv=None) -> int:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2
     skills = {d: domain_skills(d) for d in domains}
+    affordance_domains = args.affordance_domains.split(",") if args.affordance_domains else domains
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
     texts += [s for labels in skills.values() for s in labels]
     vocab = build_vocab(texts)
@@ -104,6 +108,7 @@ def main(argv=None) -> int:
 
     def save(ema, step):
         save_checkpoint(ema, args.out, "hi_vlm", meta={"step": step, "episodes": n_episodes, "skills": skills,
+                                                       "affordance_domains": affordance_domains,
                                                        "synthetic": not args.no_synthetic, "examples": len(examples)})
 
     train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,

@@ -94,6 +94,9 @@ def test_unusable_or_unintelligible_words_get_a_clarification_and_the_node_lives
             time.sleep(0.05)
         assert rows(out["utterances"])[before:][:1] and \
             rows(out["utterances"])[before]["text"].startswith(CLARIFY.split(".")[0]), rows(out["utterances"])[before:]
+    # a joint state with NaN positions (a broken driver beside the bridge's good ones) is left out
+    spawn(peer("joint-state", "--positions", ",".join(["nan"] * 7), "--seconds", "4"), "nan_state")
+    high.wait_for("ignored a joint state with NaN", timeout=15)
     assert high.popen.poll() is None
     time.sleep(1.5)
     assert rows(out["commands"])[-1]["trigger"] == PERIODIC  # still deciding every second

@@ -30,12 +30,13 @@ def in_process(checkpoint: str, n: int) -> None:
     from hirobot_sim.world import World
 
     runner = HighLevelRunner(checkpoint, "table_bussing", threads=1)
-    image = World("table_bussing", 1004).render("shoulder")
+    world = World("table_bussing", 1004)
+    image, state = world.render("front"), world.state()
     rows = []
     for i in range(n + 3):
         turns = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."],
                  ["command", "pick up the black spoon"], ["user", WORDS[i % len(WORDS)]]]
-        d = runner.decide(image, turns)
+        d = runner.decide(image, turns, state=state)
         if i >= 3:  # warm-up
             tokens = d.command_tokens + d.utterance_tokens
             rows.append((d.prefill_s, (d.total_s - d.prefill_s) / max(tokens, 1), d.command_s, d.total_s, tokens))

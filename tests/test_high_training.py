@@ -1,0 +1,69 @@
+"""High-level training end to end on a real demo episode: the joint state reaches the model, the
+checkpoint decides with it, and a warm start keeps the answer vocabulary."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hirobot_high import train
+from hirobot_high.data import frame_state
+from hirobot_high.policy import HighLevelRunner
+
+SMALL = {"d_model": 64, "n_heads": 4, "layers": 2, "image_size": 32, "image_grid": 2, "warmup_steps": 2}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from hirobot_sim.episodes import record_episode
+
+    root = tmp_path_factory.mktemp("demos")
+    assert record_episode("table_bussing", 3, root)["success"]
+    return root
+
+
+def config(path) -> dict:
+    return json.loads((path / "config.json").read_text())
+
+
+def test_training_samples_carry_the_joint_state_of_their_frame(demos):
+    import numpy as np
+
+    from hirobot_high.configuration_hi_vlm import HiVLMConfig
+    from hirobot_high.data import Conversations, demo_conversations
+    from hirobot_high.pgen import Generator
+    from hirobot_sim.episodes import DemoDataset
+
+    examples, frames, _, states, _ = demo_conversations(demos, ["table_bussing"], 32, Generator(seed=0))
+    ep = DemoDataset(demos).episode(0)
+    data = Conversations(examples, frames, HiVLMConfig(vocab=(0, 100, 101, 102), state_dim=17, **SMALL), states=states)
+    for i in (0, len(data) // 2, len(data) - 1):
+        item, ex = data[i], examples[i]
+        assert item["state_known"]
+        assert np.array_equal(item["state"][:7].numpy(), ep.state[ep.image_steps[ex.frame]]) and not item["state"][7:].any()
+    grips = {round(float(data[i]["state"][6]), 1) for i in range(len(data))}
+    assert min(grips) < 0.1 and max(grips) > 0.5  # frames with the gripper open and closed on an object
+
+
+def test_trains_with_the_joint_state_and_warm_starts_on_the_same_vocabulary(demos, tmp_path):
+    from hirobot_sim.episodes import DemoDataset
+
+    common = ["--demos", str(demos), "--domains", "table_bussing", "--batch-size", "4", "--log-every", "1"]
+    first = tmp_path / "first"
+    assert train.main(common + ["--out", str(first), "--steps", "3", "--affordance-domains", "table_bussing",
+                                "--config", json.dumps({**SMALL, "state_dim": 17, "state_dropout": 0.5})]) == 0
+    saved = config(first)
+    assert saved["config"]["state_dim"] == 17 and saved["meta"]["affordance_domains"] == ["table_bussing"]
+    ep = DemoDataset(demos).episode(0)
+    runner = HighLevelRunner(first, "table_bussing")
+    state = frame_state(ep, 10)
+    assert state.shape == (7,)  # one arm: six joints and the gripper, padded to 17 inside
+    for s in (state, None):
+        assert runner.decide(ep.images["front"][10], [["user", "clean up the table"]], state=s).command in runner.skills
+    # --init: the warm start's answer vocabulary is kept, its weights loaded, the new state layer's too
+    second = tmp_path / "second"
+    assert train.main(common + ["--out", str(second), "--steps", "2", "--init", str(first),
+                                "--config", json.dumps({**SMALL, "state_dim": 17})]) == 0
+    assert config(second)["config"]["vocab"] == saved["config"]["vocab"]
+    assert (first / "train_log.csv").read_text().count("\n") >= 3

@@ -2,9 +2,9 @@
 
 Subscribes /hirobot/camera/<overview>/image_raw, /hirobot/joint_states (for a checkpoint that takes the
 robot's state: is something in the gripper, where is the base), /hirobot/prompt and
-/hirobot/interjection (std_msgs/String). Reruns every ``period`` seconds and at once when the user says something; if an inference is
-running then, the next one starts as soon as it ends, with the newest conversation (requests do not
-queue up). Publishes /hirobot/command as soon as the command is decoded, then the robot's words on
+/hirobot/interjection (std_msgs/String). Reruns every ``period`` seconds and at once when the user
+says something; if an inference is running then, the next one starts as soon as it ends, with the
+newest conversation (requests do not queue up). Publishes /hirobot/command as soon as the command is decoded, then the robot's words on
 /hirobot/utterance (the low level never sees them). The conversation (the user's words, the robot's
 answers, the commands issued) is the model's memory; a new prompt starts a new one.
 

@@ -1,5 +1,5 @@
 """High-level training end to end on a real demo episode: the joint state reaches the model, the
-checkpoint decides with it, and a warm start keeps the answer vocabulary."""
+checkpoint decides with it, and a warm start keeps the answer vocabulary (and grows it)."""
 
 from __future__ import annotations
 
@@ -46,12 +46,12 @@ def test_training_samples_carry_the_joint_state_of_their_frame(demos):
     assert min(grips) < 0.1 and max(grips) > 0.5  # frames with the gripper open and closed on an object
 
 
-def test_trains_with_the_joint_state_and_warm_starts_on_the_same_vocabulary(demos, tmp_path):
+def test_trains_with_the_joint_state_and_warm_starts_on_a_grown_vocabulary(demos, tmp_path):
     from hirobot_sim.episodes import DemoDataset
 
     common = ["--demos", str(demos), "--domains", "table_bussing", "--batch-size", "4", "--log-every", "1"]
     first = tmp_path / "first"
-    assert train.main(common + ["--out", str(first), "--steps", "3", "--affordance-domains", "table_bussing",
+    assert train.main(common + ["--out", str(first), "--steps", "3", "--affordance-domains", "table_bussing", "--no-synthetic",
                                 "--config", json.dumps({**SMALL, "state_dim": 17, "state_dropout": 0.5})]) == 0
     saved = config(first)
     assert saved["config"]["state_dim"] == 17 and saved["meta"]["affordance_domains"] == ["table_bussing"]
@@ -61,9 +61,11 @@ def test_trains_with_the_joint_state_and_warm_starts_on_the_same_vocabulary(demo
     assert state.shape == (7,)  # one arm: six joints and the gripper, padded to 17 inside
     for s in (state, None):
         assert runner.decide(ep.images["front"][10], [["user", "clean up the table"]], state=s).command in runner.skills
-    # --init: the warm start's answer vocabulary is kept, its weights loaded, the new state layer's too
+    # --init on data that says more (p_gen's answers): the warm start's vocabulary comes first, the
+    # tokens it lacks after it, and its weights load
     second = tmp_path / "second"
     assert train.main(common + ["--out", str(second), "--steps", "2", "--init", str(first),
                                 "--config", json.dumps({**SMALL, "state_dim": 17})]) == 0
-    assert config(second)["config"]["vocab"] == saved["config"]["vocab"]
+    grown = config(second)["config"]["vocab"]
+    assert grown[:len(saved["config"]["vocab"])] == saved["config"]["vocab"] and len(grown) > len(saved["config"]["vocab"])
     assert (first / "train_log.csv").read_text().count("\n") >= 3

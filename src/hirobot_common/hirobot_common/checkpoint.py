@@ -60,10 +60,11 @@ def load_checkpoint(path, model_type: str, config_cls, model_cls, what: str, how
     return model.eval(), doc.get("meta", {})
 
 
-def warm_start(model, path, skip=()) -> list[str]:
+def warm_start(model, path, skip=(), adapt=None) -> list[str]:
     """Load a checkpoint's weights into ``model`` before training (``--init``): layers the checkpoint
     lacks keep their fresh init and are returned; weights the model has no place for are an error.
-    Weights under the ``skip`` prefixes are not taken (those parts come from elsewhere)."""
+    Weights under the ``skip`` prefixes are not taken (those parts come from elsewhere); ``adapt``
+    (state dict -> state dict) may reshape the rest first (a grown vocabulary)."""
     from safetensors.torch import load_file
 
     path = pathlib.Path(path)
@@ -71,6 +72,8 @@ def warm_start(model, path, skip=()) -> list[str]:
         raise CheckpointError(f"--init {path}: no model.safetensors there")
     state = {k: v for k, v in load_file(str(path / "model.safetensors")).items()
              if not any(k.startswith(p + ".") for p in skip)}
+    if adapt is not None:
+        state = adapt(state)
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # a shape mismatch

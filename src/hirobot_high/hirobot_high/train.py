@@ -78,18 +78,27 @@ def main(argv=None) -> int:
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
     texts += [s for labels in skills.values() for s in labels]
     vocab = build_vocab(texts)
-    if args.init:  # keep the warm start's answer vocabulary, so its output layer stays aligned
+    init_vocab = []
+    if args.init:  # the warm start's answer vocabulary first (its output layer stays aligned), then new tokens
         init_vocab = json.loads((pathlib.Path(args.init) / "config.json").read_text())["config"]["vocab"]
-        missing = sorted(set(vocab) - set(init_vocab))
-        if missing:
-            raise SystemExit(f"--init {args.init}: this data's answers need {len(missing)} WordPiece token(s) its "
-                             f"vocabulary lacks ({encoder().tokenizer.decode(missing[:10])!r}): train without --init")
-        vocab = list(init_vocab)
+        vocab = list(init_vocab) + sorted(set(vocab) - set(init_vocab))
     cfg = HiVLMConfig(vocab=vocab, scene_labels=grounding, **overrides)
     word_vectors = encoder().word.weight[torch.tensor(vocab)].detach()
     model = HiVLM(cfg, word_vectors)
+
+    def grow_vocabulary(state: dict) -> dict:
+        """New answer tokens start with output bias 0; word vectors come from MiniLM anyway."""
+        grown = len(vocab) - len(init_vocab)
+        state = {k: v for k, v in state.items() if k not in ("word_vectors", "vocab_ids")}
+        if grown and "out_bias" in state:
+            state["out_bias"] = torch.cat([state["out_bias"], state["out_bias"].new_zeros(grown)])
+        return state
+
     if args.init and not (pathlib.Path(args.out) / "train_state.pt").is_file():
-        new = warm_start(model, args.init, skip=VISION_PARTS if vision else ())
+        if len(vocab) > len(init_vocab):
+            print(f"--init {args.init}: {len(vocab) - len(init_vocab)} new answer token(s) "
+                  f"({encoder().tokenizer.decode(vocab[len(init_vocab):][:12])!r})", file=sys.stderr)
+        new = warm_start(model, args.init, skip=VISION_PARTS if vision else (), adapt=grow_vocabulary)
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     if vision and not (pathlib.Path(args.out) / "train_state.pt").is_file():
         try:

@@ -40,6 +40,13 @@ class BagMessage:
     publish_time_ns: int
 
 
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml: ~10x faster on a folder of bags
+
+
+def _load_yaml(text: str):
+    return yaml.load(text, Loader=_YAML_LOADER)
+
+
 def _mcap_files(path: pathlib.Path) -> list[pathlib.Path]:
     if path.is_file():
         return [path]
@@ -49,7 +56,7 @@ def _mcap_files(path: pathlib.Path) -> list[pathlib.Path]:
     meta = path / "metadata.yaml"
     if meta.is_file():
         try:
-            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            info = _load_yaml(meta.read_text())["rosbag2_bagfile_information"]
             names = list(info.get("relative_file_paths") or [])
             if info.get("storage_identifier", "mcap") != "mcap":
                 raise BagError(f"{path} is a {info['storage_identifier']!r} bag; only mcap bags are supported")
@@ -106,7 +113,7 @@ class BagReader:
                         schema = schemas.get(record.schema_id)
                         qos_text = record.metadata.get("offered_qos_profiles", "")
                         try:
-                            qos = yaml.safe_load(qos_text) or [] if qos_text else []
+                            qos = _load_yaml(qos_text) or [] if qos_text else []
                         except yaml.YAMLError:
                             qos = []
                         topics[record.topic] = TopicInfo(
@@ -145,7 +152,7 @@ class BagReader:
         meta = self.path / "metadata.yaml"
         if not meta.is_file():
             return {}
-        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+        info = _load_yaml(meta.read_text())["rosbag2_bagfile_information"]
         return dict(info.get("custom_data") or {})
 
     def time_range(self) -> tuple[int, int]:

@@ -299,3 +299,19 @@ def test_the_joint_state_token_tells_a_held_object_from_none_and_an_unknown_stat
     assert all(torch.allclose(a[0][:, :, :n], b[0][:, :, :n], atol=1e-5) for a, b in zip(c1, c2))
     with pytest.raises(ValueError, match="does not fit the model's state_dim"):
         robot_state(np.zeros(16), 8)
+
+
+def test_batched_text_features_equal_the_ones_computed_one_at_a_time():
+    from hirobot_high.data import precompute_text_features, sentence_features, user_features
+    from hirobot_high.pgen import Example
+
+    cfg = HiVLMConfig(vocab=(0,), **SMALL)
+    texts = ["wipe down every dish", "Sure, I'll clean up the table.", "keep the grey fork out of the box, please",
+             "pick up the yellow plate"]
+    alone = {t: (encoder().encode([t])[0][0][:cfg.user_tokens], encoder()([t])[0]) for t in texts}
+    ex = Example("table_bussing", 0, [["user", t] for t in texts], SKILLS[0], "", "task_prompt", "none", "plain", {}, [])
+    assert precompute_text_features([ex], cfg) == len(texts)
+    assert precompute_text_features([ex], cfg) == 0  # cached: nothing encoded twice
+    for t in texts:
+        assert torch.allclose(user_features(t, cfg.user_tokens), alone[t][0], atol=1e-5)
+        assert torch.allclose(sentence_features(t), alone[t][1], atol=1e-5)

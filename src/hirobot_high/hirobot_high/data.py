@@ -33,16 +33,37 @@ def encoder():
     return shared_encoder()
 
 
-@functools.lru_cache(maxsize=200_000)
+_USER_FEATURES: dict = {}
+_SENTENCE_FEATURES: dict = {}
+
+
 def user_features(text: str, max_tokens: int) -> torch.Tensor:
     """(T, 384) contextual MiniLM features of a user turn ([CLS] words [SEP], at most max_tokens)."""
-    return encoder().encode([text])[0][0][:max_tokens].clone()
+    key = (text, max_tokens)
+    if key not in _USER_FEATURES:
+        _USER_FEATURES[key] = encoder().encode([text])[0][0][:max_tokens].clone()
+    return _USER_FEATURES[key]
 
 
-@functools.lru_cache(maxsize=200_000)
 def sentence_features(text: str) -> torch.Tensor:
     """(384,) MiniLM sentence embedding of a robot utterance or a command."""
-    return encoder()([text])[0].clone()
+    if text not in _SENTENCE_FEATURES:
+        _SENTENCE_FEATURES[text] = encoder()([text])[0].clone()
+    return _SENTENCE_FEATURES[text]
+
+
+def precompute_text_features(examples, cfg: HiVLMConfig, batch: int = 128) -> int:
+    """Encode every distinct text of the examples' conversations in batches, sorted by length, into
+    the caches above (one at a time, a training set's ~10^4 texts cost minutes of the first epoch).
+    Returns how many were encoded."""
+    texts = sorted({text for ex in examples for _, text in ex.turns} - {t for t, _ in _USER_FEATURES}, key=len)
+    for i in range(0, len(texts), batch):
+        chunk = texts[i:i + batch]
+        tokens, pooled = encoder().encode(chunk)
+        for text, x, v in zip(chunk, tokens, pooled):
+            _USER_FEATURES[(text, cfg.user_tokens)] = x[:cfg.user_tokens].clone()
+            _SENTENCE_FEATURES[text] = v.clone()
+    return len(texts)
 
 
 def token_ids(text: str) -> list[int]:

@@ -23,7 +23,8 @@ from hirobot_common.training import distributed_setup, train
 from hirobot_sim.scene import DOMAINS
 
 from .configuration_hi_vlm import HiVLMConfig
-from .data import Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, scene_labels
+from .data import (Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder,
+                   precompute_text_features, scene_labels)
 from .modeling_hi_vlm import HiVLM
 from .pgen import CLARIFY, Generator
 from .vision_pretrain import VISION_PARTS, load_vision
@@ -109,10 +110,11 @@ def main(argv=None) -> int:
                              f"(image_size, image_grid, d_model): {str(exc)[:300]}") from None
         print(f"image encoder and grounding head from {args.vision}"
               f"{' (trained on)' if args.grounding else ' (frozen)'}", file=sys.stderr)
+    encoded = precompute_text_features(examples, cfg)
     data = Conversations(examples, frames, cfg, scenes, states)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
-        print(f"{n_episodes} episodes, {len(examples)} conversations, vocabulary {len(vocab)}, "
+        print(f"{n_episodes} episodes, {len(examples)} conversations ({encoded} distinct texts), vocabulary {len(vocab)}, "
               f"{params / 1e6:.2f} M parameters, {world} process(es)", file=sys.stderr)
 
     def save(ema, step):

@@ -1,7 +1,8 @@
 """The training loop both policies share: the paper's recipe, resumable, DDP-ready, logged.
 
 AdamW (betas and no weight decay from the config), gradient clipping, an EMA of the weights (what gets
-saved and served), linear LR warm-up then constant. ``torchrun`` / ``torch.distributed.run`` sets
+saved and served; its decay warms up as (1 + step) / (10 + step) to the config's: with a flat 0.999 the
+initial weights, a warm start's or a fresh random init, would still be 37% of it after 1000 steps), linear LR warm-up then constant. ``torchrun`` / ``torch.distributed.run`` sets
 WORLD_SIZE/RANK: the loop then wraps the model in DistributedDataParallel (gloo on CPU, nccl on GPUs)
 and each rank draws its own samples. Rank 0 writes <out>/train_state.pt (resume: run the same command
 again), <out>/train_log.csv, <out>/loss.png and the EMA checkpoint through ``save_fn(ema, step)``.
@@ -109,9 +110,10 @@ def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: 
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         sched.step()
-        with torch.no_grad():
+        with torch.no_grad():  # decay warmed up: the EMA of a short run is not mostly its initial weights
+            decay = min(cfg.ema_decay, (1 + step) / (10 + step))
             for e, p in zip(ema.parameters(), model.parameters()):
-                e.lerp_(p, 1.0 - cfg.ema_decay)
+                e.lerp_(p, 1.0 - decay)
         step += 1
         window.append(loss.item())
         for k, v in info.items():  # the loss's parts (auxiliary losses), logged beside it

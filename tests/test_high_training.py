@@ -46,6 +46,27 @@ def test_training_samples_carry_the_joint_state_of_their_frame(demos):
     assert min(grips) < 0.1 and max(grips) > 0.5  # frames with the gripper open and closed on an object
 
 
+def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
+    """The node's history holds a command from the moment it is sent: a pick last in it may be under
+    way (go on with it) or done (put the object away); only the image and the gripper tell."""
+    from hirobot_high.data import build_examples
+    from hirobot_high.pgen import Generator
+    from hirobot_sim.episodes import DemoDataset
+
+    ep = DemoDataset(demos).episode(0)
+    after_pick = {"continued": 0, "put": 0}
+    for ex in build_examples([ep], Generator(seed=1), seed=1):
+        commands = [text for who, text in ex.turns if who == "command"]
+        if ex.response == "none" and commands and commands[-1].startswith("pick up"):
+            assert ex.command in ex.acceptable
+            if ex.command == commands[-1]:
+                after_pick["continued"] += 1
+                assert ex.command not in ex.done  # under way: the demo's frame is inside that pick
+            elif ex.command.startswith("put "):
+                after_pick["put"] += 1
+    assert min(after_pick.values()) >= 3, after_pick
+
+
 def test_trains_with_the_joint_state_and_warm_starts_on_a_grown_vocabulary(demos, tmp_path):
     from hirobot_sim.episodes import DemoDataset
 

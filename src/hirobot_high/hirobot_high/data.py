@@ -190,9 +190,13 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
                 if ex is None:
                     continue
                 ex.episode, ex.frame = ep.name, frame
-                # the ongoing command was already issued: keep issuing it (nothing new was said)
-                if ex.response == "none" and ex.command == ongoing and rng.random() < 0.5:
+                # the ongoing command was already issued (the node's history holds it from the moment
+                # it is sent): keep issuing it. Any acceptable ongoing command, not only the oracle's
+                # first choice: else a pick in the history almost always meant "picked", and the model
+                # commanded the put a second into the pick, whatever the gripper held
+                if ex.response == "none" and ongoing in ex.acceptable and rng.random() < 0.5:
                     ex.turns = ex.turns + [["command", ongoing]]
+                    ex.command = ongoing
                 out.append(ex)
     return out
 

@@ -172,3 +172,11 @@ def test_missing_whisper_model_is_a_clear_error(spawn, tmp_path):
     write_wav(wav, EspeakEngine().synthesize("leave the rest"))
     cli = run_hirobot("listen", "--wav", str(wav), "--model-dir", str(tmp_path / "nowhere"))
     assert cli.returncode == 2 and "no Whisper model" in cli.stderr, cli.stderr
+
+
+def test_every_word_the_robot_expects_has_a_pronunciation():
+    """PocketSphinx refuses a grammar with a word its dictionary lacks: every p_gen phrasing must be sayable."""
+    from hirobot_speech.stt import _dictionary, expected_phrases, normalize
+
+    words = {line.split()[0].lower() for line in _dictionary().splitlines() if line.strip()}
+    assert not {w for p in expected_phrases() for w in normalize(p).split()} - words

@@ -34,7 +34,7 @@ import numpy as np
 from .audio import RATE
 
 # words the shipped dictionary lacks: their pronunciations (CMU phones)
-EXTRA_PRONUNCIATIONS = {"kitkat": "K IH T K AE T", "twix": "T W IH K S"}
+EXTRA_PRONUNCIATIONS = {"kitkat": "K IH T K AE T", "twix": "T W IH K S", "dishware": "D IH SH W EH R"}
 
 
 def normalize(text: str) -> str:

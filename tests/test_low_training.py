@@ -72,6 +72,49 @@ def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(de
     assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(obj.pos, dtype=torch.float32))
 
 
+def test_flat_synthetic_samples_swap_the_command_for_user_words_that_lead_to_the_skill(demos):
+    """The flat VLA with synthetic data: p_gen words in place of the command, only words under which
+    the segment's own skill is what the oracle accepts."""
+    import collections
+
+    from hirobot_high.data import flat_words
+    from hirobot_high.intent import acceptable_commands
+    from hirobot_high.pgen import Generator
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset
+
+    ep = DemoDataset(demos).episode(0)
+    segments = flat_words(ep, Generator(seed=0))
+    assert len(segments) >= 3 and {s[:2] for s in segments} <= {(s["start"], s["end"]) for s in ep.segments}
+    assert all(words for *_, words in segments)
+    from hirobot_sim.scene import sample_layout
+
+    generator = Generator(seed=0)  # the same words again, now with their conversations, to check each
+    layout, done, checked = sample_layout(ep.domain, ep.seed), [], 0
+    for start, _, words in segments:
+        label = ep.labels[start]
+        for _ in range(4):
+            for ex in generator.moment_examples(layout, done):
+                users = [t for who, t in ex.turns if who == "user"]
+                if users[-1] in words and ex.response != "clarification":
+                    assert label in acceptable_commands(layout, ex.intent, done), (users[-1], label)
+                    checked += 1
+        done.append(label)
+    assert checked >= sum(len(w) for *_, w in segments)
+
+    cfg = FlowVLAConfig(**TINY, segment_start_boost=0)
+    texts = {}
+    data = ChunkSamples([ep], cfg, lambda t: texts.update({x: torch.randn(384) for x in t}) or texts,
+                        words=lambda e: segments, words_share=0.5)
+    assert set(data.text_table) >= {w for *_, ws in segments for w in ws} | set(ep.labels)
+    start, end, words = segments[0]
+    drawn = collections.Counter(data.command_text(0, start + 1) for _ in range(400))
+    assert 150 < drawn[ep.labels[start]] < 250                      # half the label, half the words
+    assert set(drawn) - {ep.labels[start]} <= set(words) and len(drawn) > 2
+    plain = ChunkSamples([ep], cfg, texts)                          # without words: always the label
+    assert all(plain.command_text(0, k) == ep.labels[k] for k in range(0, ep.num_steps, 7))
+
+
 def free_port() -> int:
     import socket
 
@@ -80,11 +123,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def train(demos, out, steps, nproc=1):
+def train(demos, out, steps, nproc=1, module="hirobot_low.train", extra=()):
     # one machine: rendezvous and gloo on loopback
     cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", "--master-addr=127.0.0.1",
            f"--master-port={free_port()}"] if nproc > 1 else [sys.executable]
-    cmd += ["-m", "hirobot_low.train", "--domain", "table_bussing", "--demos", str(demos), "--out", str(out),
+    cmd += ["-m", module, *extra, "--domain", "table_bussing", "--demos", str(demos), "--out", str(out),
             "--steps", str(steps), "--batch-size", "4", "--log-every", "1", "--save-every", "2",
             "--threads", "1", "--config", json.dumps(TINY)]
     env = dict(os.environ, GLOO_SOCKET_IFNAME="lo")
@@ -104,6 +147,16 @@ def test_ddp_two_processes_train_and_resume(demos, tmp_path):
     log = (out / "train_log.csv").read_text().splitlines()
     # the auxiliary losses are logged beside the total
     assert log[0] == "step,loss,lr,seconds,keypoint_loss,target_loss" and len(log) == 5 and (out / "loss.png").is_file()
+
+
+def test_flat_vla_with_synthetic_data_trains_on_user_words(demos, tmp_path):
+    result = train(demos, tmp_path / "flat", steps=2, module="hirobot_high.train_flat", extra=("--share", "0.5"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    model, meta = load_policy(tmp_path / "flat")
+    assert meta["synthetic_words_share"] == 0.5 and "go back to home position" in meta["skills"]
+    assert not any("?" in s for s in meta["skills"])          # the skills, not the user's words
+    bad = train(demos, tmp_path / "bad", steps=2, module="hirobot_high.train_flat", extra=("--share", "2"))
+    assert bad.returncode == 2 and "--share must be in (0, 1]" in bad.stderr
 
 
 def test_checkpoint_reloads_bit_exactly_and_broken_ones_fail_clearly(tmp_path):

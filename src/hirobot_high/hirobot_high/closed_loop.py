@@ -10,7 +10,9 @@ words, the low level a chunk every 0.2 s, the robot at 50 Hz. Scored:
       early does not complete a task), and its violations
 Methods (the paper's): hi_robot (the VLM + low level), oracle (the task oracle as high level: the
 paper's expert human), zero_shot (language-model high level), flat (the low level given the user's
-words directly), hi_robot_no_synth (the VLM trained without p_gen). Results append to a JSONL file
+words directly), flat_synth (the same with a low level trained on p_gen words too:
+checkpoints/low_<domain>_flat_synth, hirobot_low.train --synthetic-words), hi_robot_no_synth (the
+VLM trained without p_gen). Results append to a JSONL file
 (resumable: finished episodes are skipped), episodes run in parallel processes.
 
   hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl
@@ -38,11 +40,13 @@ from hirobot_sim.world import CONTROL_HZ, World
 from .configuration_hi_vlm import OVERVIEW_CAMERA
 from .intent import HOME, IntentError, acceptable_commands, apply_intent, natural_destination
 
-METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "hi_robot_no_synth")
+METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "flat_synth", "hi_robot_no_synth")
+FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words go to the low level
 HIGH_PERIOD_S = 1.0
 CHUNK_EVERY = 10          # control steps per low-level chunk (0.2 s)
 ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
 LOW_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}" for d in DOMAINS}
+FLAT_SYNTH_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}_flat_synth" for d in DOMAINS}
 HIGH_CHECKPOINTS = {"hi_robot": ROOT / "checkpoints" / "high", "hi_robot_no_synth": ROOT / "checkpoints" / "high_no_synthetic"}
 
 
@@ -126,9 +130,10 @@ def _high(method: str, domain: str):
 
 
 @functools.lru_cache(maxsize=3)
-def _low(domain: str):
+def _low(domain: str, method: str = ""):
     from hirobot_low.policy import LowLevelRunner
-    return LowLevelRunner(str(LOW_CHECKPOINTS[domain]), threads=1)
+    table = FLAT_SYNTH_CHECKPOINTS if method == "flat_synth" else LOW_CHECKPOINTS
+    return LowLevelRunner(str(table[domain]), threads=1)
 
 
 def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
@@ -138,8 +143,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     layout = world.layout
     scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
     intent = {"base": scenario["base"], "ops": list(scenario.get("ops", []))}
-    low = _low(domain)
-    high = OracleHigh(world) if method == "oracle" else None if method == "flat" else _high(method, domain)
+    low = _low(domain, method)
+    high = OracleHigh(world) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
     command, last_high, trigger = None, -1e9, True

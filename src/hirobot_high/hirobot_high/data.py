@@ -201,6 +201,28 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
     return out
 
 
+def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[tuple[int, int, list[str]]]:
+    """The paper's "flat VLA with synthetic data": [(start step, end step, user words)] per planned
+    skill segment of a demo, the latest user words of p_gen conversations at that moment for which
+    the segment's skill is an acceptable next command (not the unclear ones the robot asks about). A flat policy gets those words instead of the
+    command (closed_loop's ``flat`` methods give it the user's latest words)."""
+    layout = sample_layout(ep.domain, ep.seed)
+    planned = {step[0] for step in plan(layout, ep.task)}
+    done, out = [], []
+    for seg in ep.segments:
+        if seg["label"] not in planned:
+            continue
+        words = set()
+        for _ in range(per_segment):
+            for ex in generator.moment_examples(layout, done):
+                users = [text for who, text in ex.turns if who == "user"]
+                if users and seg["label"] in ex.acceptable and ex.response != "clarification":
+                    words.add(users[-1])
+        out.append((seg["start"], seg["end"], sorted(words)))
+        done.append(seg["label"])
+    return out
+
+
 def overview_frames(ep: Episode, indices, size: int) -> dict:
     """{(episode name, frame index): (3, size, size) uint8} of the episode's overview camera."""
     import cv2

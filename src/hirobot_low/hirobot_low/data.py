@@ -51,14 +51,19 @@ def skill_targets(ep) -> dict:
 
 
 class ChunkSamples(torch.utils.data.Dataset):
-    """Every control step of every episode as one sample; ``text_table`` maps labels to embeddings."""
+    """Every control step of every episode as one sample; ``text_table`` maps texts to embeddings."""
 
-    def __init__(self, episodes, cfg: FlowVLAConfig, text_table):
+    def __init__(self, episodes, cfg: FlowVLAConfig, text_table, words=None, words_share: float = 0.0, seed: int = 0):
         """``episodes``: any iterable (a generator keeps one full-size episode in memory at a time);
-        ``text_table``: {label: embedding}, or a function that builds it from the sorted labels."""
+        ``text_table``: {text: embedding}, or a function that builds it from the sorted texts.
+        ``words(ep)`` -> [(start step, end step, [user words])] (hirobot_high.data.flat_words): in
+        ``words_share`` of the samples inside such a segment the command is one of those words instead
+        of the skill label (the flat VLA trained with synthetic data)."""
         self.cfg = cfg
         self.keypoint_camera = None
+        self.words_share, self.rng = words_share, np.random.default_rng(seed)
         self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
+        self.words = []  # per episode: [(start, end, [texts])]
         for e, ep in enumerate(episodes):
             missing = [c for c in cfg.cameras if c not in ep.images]
             if missing:
@@ -72,12 +77,14 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.actions.append(ep.action.astype(np.float32))
             self.labels.append(ep.labels)
             self.targets.append(skill_targets(ep))
+            self.words.append(words(ep) if words is not None else [])
             self.index += [(e, k) for k in range(ep.num_steps)]
             for seg in ep.segments:  # see FlowVLAConfig.segment_start_boost
                 start = seg["start"]
                 early = range(start, min(seg["end"], start + cfg.segment_start_steps))
                 self.index += [(e, k) for k in early] * cfg.segment_start_boost
-        self.text_table = text_table(sorted({lab for labels in self.labels for lab in labels})) if callable(text_table) else text_table
+        texts = {lab for labels in self.labels for lab in labels} | {t for segs in self.words for *_, ts in segs for t in ts}
+        self.text_table = text_table(sorted(texts)) if callable(text_table) else text_table
 
     def __len__(self) -> int:
         return len(self.index)
@@ -96,6 +103,14 @@ class ChunkSamples(torch.utils.data.Dataset):
         targets = np.concatenate(targets)
         return {"state_mean": states.mean(0), "state_std": states.std(0), "action_mean": targets.mean(0),
                 "action_std": targets.std(0)}
+
+    def command_text(self, e: int, k: int) -> str:
+        """The command of step k: its skill label or, in ``words_share`` of the samples, user words."""
+        if self.words_share and self.rng.random() < self.words_share:
+            texts = next((ts for start, end, ts in self.words[e] if start <= k < end), None)
+            if texts:
+                return texts[self.rng.integers(len(texts))]
+        return self.labels[e][k]
 
     def __getitem__(self, i: int) -> dict:
         e, k = self.index[i]
@@ -117,7 +132,7 @@ class ChunkSamples(torch.utils.data.Dataset):
                 "target_pixel": torch.tensor(pixel if pixel_ok else np.zeros(2), dtype=torch.float32),
                 "target_pixel_valid": torch.tensor(pixel_ok),
                 "images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
-                "text": self.text_table[self.labels[e][k]],
+                "text": self.text_table[self.command_text(e, k)],
                 "state": torch.from_numpy(self.states[e][k]),
                 "actions": torch.from_numpy(chunk),
                 "action_valid": torch.from_numpy(valid)}

@@ -3,6 +3,7 @@
   python -m hirobot_low.train --domain table_bussing --demos demos --out checkpoints/low_table_bussing
   python -m hirobot_low.train ... --demos demos demos_recovery --init checkpoints/low_table_bussing   (DAgger round)
   torchrun --nproc-per-node 2 -m hirobot_low.train ...        (gloo on CPU, nccl on GPUs)
+  python -m hirobot_high.train_flat ...   (the flat VLA with synthetic data: this trainer, p_gen words)
 
 Recipe (the paper's): AdamW betas (0.9, 0.95), no weight decay, gradient clipping at 1, EMA 0.999, LR
 warm-up then constant; state/action normalization stored in the checkpoint. Writes
@@ -45,7 +46,8 @@ def embed_labels(labels) -> dict:
     return {lab: vectors[i] for i, lab in enumerate(labels)}
 
 
-def main(argv=None) -> int:
+def main(argv=None, words=None, words_share: float = 0.0) -> int:
+    """``words``, ``words_share``: see ChunkSamples (a flat VLA's user words in place of commands)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", required=True, choices=DOMAINS)
     ap.add_argument("--demos", required=True, nargs="+",
@@ -86,7 +88,8 @@ def main(argv=None) -> int:
                 "relative_action_dims": [a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
     del first
-    data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels)  # one full episode in memory at a time
+    data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels,  # one full episode in memory at a time
+                        words=words, words_share=words_share if words else 0.0, seed=args.seed + rank)
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():
@@ -99,7 +102,8 @@ def main(argv=None) -> int:
 
     def save(ema, step):
         save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n,
-                                         "skills": sorted(data.text_table)})
+                                         "skills": sorted({lab for labels in data.labels for lab in labels}),
+                                         "synthetic_words_share": words_share if words else 0.0})
 
     train(model, data, cfg, out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           log_every=args.log_every, save_every=args.save_every, title="flow-matching loss",

@@ -55,7 +55,7 @@ def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
 
     ep = DemoDataset(demos).episode(0)
     after_pick = {"continued": 0, "put": 0}
-    for ex in build_examples([ep], Generator(seed=1), seed=1):
+    for ex in build_examples([ep], Generator(seed=1), seed=1, per_segment=4):
         commands = [text for who, text in ex.turns if who == "command"]
         if ex.response == "none" and commands and commands[-1].startswith("pick up"):
             assert ex.command in ex.acceptable
@@ -65,6 +65,35 @@ def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
             elif ex.command.startswith("put "):
                 after_pick["put"] += 1
     assert min(after_pick.values()) >= 3, after_pick
+
+
+def test_a_put_is_done_once_the_gripper_lets_go(demos):
+    """The demos label a put until the arm has backed off; for the high level it is done at the
+    release, so those frames ask for the next command, never for the put again."""
+    import random
+
+    from hirobot_high.data import moments, release_step
+    from hirobot_sim.episodes import DemoDataset
+
+    ep = DemoDataset(demos).episode(0)
+    puts = [s for s in ep.segments if s["label"].startswith("put ")]
+    picks = [s for s in ep.segments if s["label"].startswith("pick up")]
+    assert puts and picks and all(release_step(ep, s, 1) is None for s in picks)
+    for seg in puts:
+        released = release_step(ep, seg, 1)
+        assert seg["start"] < released < seg["end"]
+        assert ep.state[released - 1, 6] >= 0.5 and (ep.state[released:seg["end"], 6] < 0.5).all()
+    seen = {"holding": 0, "released": 0}
+    for frame, done, ongoing in moments(ep, random.Random(0), per_segment=50):
+        step = int(ep.image_steps[frame])
+        seg = next(s for s in ep.segments if s["start"] <= step <= s["end"])
+        if seg in puts and step > release_step(ep, seg, 1):
+            assert ongoing is None and done[-1] == seg["label"]
+            seen["released"] += 1
+        elif seg in puts:
+            assert ongoing == seg["label"] and seg["label"] not in done and ep.state[step, 6] >= 0.5
+            seen["holding"] += 1
+    assert min(seen.values()) >= len(puts), seen
 
 
 def test_trains_with_the_joint_state_and_warm_starts_on_a_grown_vocabulary(demos, tmp_path):

@@ -15,9 +15,9 @@ import re
 import numpy as np
 import torch
 
-from hirobot_sim.episodes import IMAGE_EVERY, Episode
+from hirobot_sim.episodes import Episode
 from hirobot_sim.expert import plan
-from hirobot_sim.scene import sample_layout
+from hirobot_sim.scene import ARM_JOINTS, sample_layout
 from hirobot_sim.tasks import TASKS, make_task
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
@@ -158,18 +158,35 @@ def build_vocab(texts) -> list[int]:
     return sorted(ids)
 
 
+def release_step(ep: Episode, seg: dict, arms: int) -> int | None:
+    """The step at which a segment that starts holding something lets it go for good (a put), or None.
+    The demos label a put until the arm has backed off; once released the put is done for the high
+    level (its next command is due), though the low level still finishes the motion."""
+    grippers = ep.state[seg["start"]:seg["end"], [a * (ARM_JOINTS + 1) + ARM_JOINTS for a in range(arms)]]
+    for g in grippers.T:
+        if g[0] >= 0.5 and g[-1] < 0.5:
+            return seg["start"] + int(np.flatnonzero(g >= 0.5)[-1]) + 1
+    return None
+
+
 def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
-    """(frame index, commands done before, the ongoing command) inside each skill segment of a demo."""
+    """(frame index, commands done before, the ongoing command or None) inside each skill segment of
+    a demo; a frame after a put's release has the put done and nothing ongoing."""
     layout = sample_layout(ep.domain, ep.seed)
     planned = {step[0] for step in plan(layout, ep.task)}
     done = []
     for seg in ep.segments:
         if seg["label"] not in planned:  # an injected corrective primitive, not a high-level decision
             continue
+        released = release_step(ep, seg, len(layout.arms))
         lo, hi = seg["start"] + MARGIN_STEPS, seg["end"] - MARGIN_STEPS
-        frames = sorted({s // IMAGE_EVERY for s in range(lo, hi + 1)} & set(range(len(ep.image_steps))))
+        frames = [f for f in range(len(ep.image_steps)) if lo <= ep.image_steps[f] <= hi and (
+            released is None or abs(int(ep.image_steps[f]) - released) > MARGIN_STEPS)]
         for f in rng.sample(frames, min(per_segment, len(frames))):
-            yield f, list(done), seg["label"]
+            if released is not None and ep.image_steps[f] > released:
+                yield f, done + [seg["label"]], None
+            else:
+                yield f, list(done), seg["label"]
         done.append(seg["label"])
 
 

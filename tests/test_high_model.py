@@ -230,6 +230,13 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
                                                                    "pick up one slice of bread"])
     assert after_bread == ["pick up the blue plate", "pick up one slice of bread", "put the bread on top",
                            "go back to home position"]
+    # with the put gate: the plate's put, even under way, only once the head no longer sees the plate
+    tried = ["pick up the blue plate", "put the plate in the bussing box"]
+    assert "put the plate in the bussing box" in affordable_skills(skills, labels, scene, issued=tried)
+    missed = affordable_skills(skills, labels, scene, issued=tried, gate_puts=True)
+    assert "put the plate in the bussing box" not in missed and "pick up the blue plate" in missed
+    held = affordable_skills(skills, labels, torch.tensor([0.1, 0.2, 0.2]), issued=tried, gate_puts=True)
+    assert "put the plate in the bussing box" in held and "pick up the blue plate" not in held
 
     # wired into decoding: a head that sees no red bowl never lets the model ask for it
     torch.manual_seed(1)
@@ -245,6 +252,9 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     image = np.zeros((64, 64, 3), np.uint8)
     free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
     grounded = HighLevelRunner(tmp_path / "ck", "table_bussing")
+    save_checkpoint(model, tmp_path / "gated", "hi_vlm", meta={"skills": {"table_bussing": SKILLS},
+                                                                 "put_gate_domains": ["table_bussing"]})
+    assert HighLevelRunner(tmp_path / "gated", "table_bussing").gate_puts and not grounded.gate_puts
     for words in ["clean the table", "get the bowl", "stop"]:
         assert free.decide(image, [["user", words]]).command == "pick up the red bowl"
         assert grounded.decide(image, [["user", words]]).command in ("pick up the blue plate", "go back to home position")

@@ -77,11 +77,13 @@ def put_object(label: str) -> str | None:
 
 
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
-                      threshold: float = 0.5) -> list[str]:
+                      threshold: float = 0.5, gate_puts: bool = False) -> list[str]:
     """The skills allowed by the grounding head's ``scene`` (K,) probabilities (still to pick) and the
     commands ``issued`` so far (oldest first): picks of objects the head sees, puts of the object the
     latest pick was for, every other skill, and the latest command itself whatever the head says (its
-    own pick hides the object)."""
+    own pick hides the object). ``gate_puts``: a put only once the head no longer sees the picked
+    object lying there, even when the put is under way: a grasp that missed leaves the object on the
+    table, and the pick is tried again instead of carrying nothing to the bin."""
     mine = [i for i, label in enumerate(scene_labels) if label in skills]  # other domains' entries are untrained
     available = {scene_labels[i] for i in mine if scene[i] > threshold}
     picked = next((c for c in reversed(issued) if c.startswith("pick up ")), None)
@@ -91,6 +93,8 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
             ok = label in available
         elif put_object(label) is not None:
             ok = picked is not None and picked.endswith(" " + put_object(label))
+            if gate_puts and ok and picked in available:
+                continue  # even when under way: the object still lies there
         else:
             ok = True
         if ok or (issued and label == issued[-1]):
@@ -104,7 +108,7 @@ class HighLevelRunner:
     well; README: it is what makes the pretrained eyes count)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
-                 affordance_threshold: float = 0.5):
+                 affordance_threshold: float = 0.5, gate_puts: bool | None = None):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -119,6 +123,8 @@ class HighLevelRunner:
         self.affordances = (affordances and self.model.scene_head is not None
                             and domain in self.meta.get("affordance_domains", [domain]))
         self.affordance_threshold = affordance_threshold
+        # None: the checkpoint's choice (meta put_gate_domains, see affordable_skills)
+        self.gate_puts = domain in self.meta.get("put_gate_domains", []) if gate_puts is None else gate_puts
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -173,7 +179,8 @@ class HighLevelRunner:
 
     def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
         issued = [text for who, text in turns if who == "command"]
-        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold))
+        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold,
+                                         self.gate_puts))
         if labels not in self._tries:
             if len(self._tries) > 256:
                 self._tries.clear()

@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     ap.add_argument("--affordance-domains", help="domains whose commands the grounding head may constrain at run "
                                                 "time (comma-separated; default: all): leave out one where the head "
                                                 "sees held-out demo frames poorly (hirobot_high.evaluate's grounding)")
+    ap.add_argument("--put-gate-domains", default="",
+                    help="domains where a put is allowed only once the head no longer sees the picked object "
+                         "lying there (policy.affordable_skills; comma-separated; default: none)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -120,6 +123,7 @@ def main(argv=None) -> int:
     def save(ema, step):
         save_checkpoint(ema, args.out, "hi_vlm", meta={"step": step, "episodes": n_episodes, "skills": skills,
                                                        "affordance_domains": affordance_domains,
+                                                       "put_gate_domains": [d for d in args.put_gate_domains.split(",") if d],
                                                        "synthetic": not args.no_synthetic, "examples": len(examples)})
 
     train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,

@@ -35,17 +35,17 @@ def test_state_read_from_the_simulator_follows_the_expert():
 def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path):
     out = tmp_path / "results.jsonl"
     result = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",
-                         "--scenarios", "pause_continue", "--methods", "oracle,zero_shot,flat,hi_robot",
+                         "--scenarios", "pause_continue", "--methods", "oracle,zero_shot,flat,flat_synth,hi_robot",
                          "--workers", "1", "--out", str(out), timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     rows = {r["method"]: r for r in map(json.loads, out.read_text().splitlines())}
-    assert set(rows) == {"oracle", "zero_shot", "flat", "hi_robot"} and not any("error" in r for r in rows.values())
+    assert set(rows) == {"oracle", "zero_shot", "flat", "flat_synth", "hi_robot"} and not any("error" in r for r in rows.values())
     # known: the oracle is right by definition; the flat VLA has no high level to score; nothing can be
     # put away in 4 s, and the user said "wait" at 3 s, so the oracle's last command is going home
-    assert rows["oracle"]["ia"] == 1.0 and rows["flat"]["ia"] is None
+    assert rows["oracle"]["ia"] == 1.0 and rows["flat"]["ia"] is None and rows["flat_synth"]["ia"] is None
     assert rows["oracle"]["predictions"][-1]["command"] == HOME
     assert all(r["progress"] == 0.0 for r in rows.values())
-    assert all(len(r["predictions"]) >= 4 for m, r in rows.items() if m != "flat")  # 1 Hz + the interjection
+    assert all(len(r["predictions"]) >= 4 for m, r in rows.items() if not m.startswith("flat"))  # 1 Hz + the interjection
     # resumable: a second run has nothing left to do
     again = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",
                         "--scenarios", "pause_continue", "--methods", "oracle", "--workers", "1", "--out", str(out))

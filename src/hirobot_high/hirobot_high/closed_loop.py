@@ -11,8 +11,8 @@ words, the low level a chunk every 0.2 s, the robot at 50 Hz. Scored:
 Methods (the paper's): hi_robot (the VLM + low level), oracle (the task oracle as high level: the
 paper's expert human), zero_shot (language-model high level), flat (the low level given the user's
 words directly), flat_synth (the same with a low level trained on p_gen words too:
-checkpoints/low_<domain>_flat_synth, hirobot_low.train --synthetic-words), hi_robot_no_synth (the
-VLM trained without p_gen). Results append to a JSONL file
+checkpoints/low_<domain>_flat_synth, hirobot_high.train_flat), hi_robot_no_synth (the VLM trained
+without p_gen). Results append to a JSONL file
 (resumable: finished episodes are skipped), episodes run in parallel processes.
 
   hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl

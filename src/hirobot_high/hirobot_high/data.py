@@ -169,15 +169,22 @@ def release_step(ep: Episode, seg: dict, arms: int) -> int | None:
     return None
 
 
-def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
-    """(frame index, commands done before, the ongoing command or None) inside each skill segment of
-    a demo; a frame after a put's release has the put done and nothing ongoing."""
+def planned_segments(ep: Episode):
+    """(layout, segment, commands done before it) for each skill segment of a demo that its task's plan
+    holds; injected corrective primitives are not high-level decisions and are left out."""
     layout = sample_layout(ep.domain, ep.seed)
     planned = {step[0] for step in plan(layout, ep.task)}
     done = []
     for seg in ep.segments:
-        if seg["label"] not in planned:  # an injected corrective primitive, not a high-level decision
-            continue
+        if seg["label"] in planned:
+            yield layout, seg, list(done)
+            done.append(seg["label"])
+
+
+def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
+    """(frame index, commands done before, the ongoing command or None) inside each skill segment of
+    a demo; a frame after a put's release has the put done and nothing ongoing."""
+    for layout, seg, done in planned_segments(ep):
         released = release_step(ep, seg, len(layout.arms))
         lo, hi = seg["start"] + MARGIN_STEPS, seg["end"] - MARGIN_STEPS
         frames = [f for f in range(len(ep.image_steps)) if lo <= ep.image_steps[f] <= hi and (
@@ -187,7 +194,6 @@ def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
                 yield f, done + [seg["label"]], None
             else:
                 yield f, list(done), seg["label"]
-        done.append(seg["label"])
 
 
 def build_examples(episodes, generator: Generator, evaluation: bool = False, per_segment: int = 2,
@@ -221,14 +227,11 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
 def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[tuple[int, int, list[str]]]:
     """The paper's "flat VLA with synthetic data": [(start step, end step, user words)] per planned
     skill segment of a demo, the latest user words of p_gen conversations at that moment for which
-    the segment's skill is an acceptable next command (not the unclear ones the robot asks about). A flat policy gets those words instead of the
-    command (closed_loop's ``flat`` methods give it the user's latest words)."""
-    layout = sample_layout(ep.domain, ep.seed)
-    planned = {step[0] for step in plan(layout, ep.task)}
-    done, out = [], []
-    for seg in ep.segments:
-        if seg["label"] not in planned:
-            continue
+    the segment's skill is an acceptable next command (not the unclear ones the robot asks about). A
+    flat policy gets those words instead of the command (closed_loop's ``flat`` methods give it the
+    user's latest words)."""
+    out = []
+    for layout, seg, done in planned_segments(ep):
         words = set()
         for _ in range(per_segment):
             for ex in generator.moment_examples(layout, done):
@@ -236,7 +239,6 @@ def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[
                 if users and seg["label"] in ex.acceptable and ex.response != "clarification":
                     words.add(users[-1])
         out.append((seg["start"], seg["end"], sorted(words)))
-        done.append(seg["label"])
     return out
 
 

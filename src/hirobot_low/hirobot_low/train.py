@@ -88,8 +88,9 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
                 "relative_action_dims": [a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
     del first
+    words_share = words_share if words else 0.0
     data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels,  # one full episode in memory at a time
-                        words=words, words_share=words_share if words else 0.0, seed=args.seed + rank)
+                        words=words, words_share=words_share, seed=args.seed + rank)
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():
@@ -103,7 +104,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     def save(ema, step):
         save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n,
                                          "skills": sorted({lab for labels in data.labels for lab in labels}),
-                                         "synthetic_words_share": words_share if words else 0.0})
+                                         "synthetic_words_share": words_share})
 
     train(model, data, cfg, out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           log_every=args.log_every, save_every=args.save_every, title="flow-matching loss",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
+
 from conftest import peer
 from hirobot_bringup.launcher import executable_path
 from hirobot_low.checkpoint import save_checkpoint
@@ -61,7 +63,6 @@ def test_node_survives_without_cameras_and_with_bad_states(spawn, tmp_path):
 
 
 def test_runner_refuses_nan_and_short_states(tmp_path):
-    import numpy as np
     import pytest
 
     from hirobot_low.policy import LowLevelRunner
@@ -94,3 +95,27 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert ep["skills"][1]["kind"] == "place" and ep["skills"][1].get("skipped")  # nothing held, nothing placed
     summary = summarize([ep])
     assert summary["per_skill_kind"]["pick"] == 0.0 and summary["task_progress"] == 0.0
+
+
+def test_shuffled_order_keeps_pairs_and_bread_in_place():
+    from hirobot_low.evaluate import shuffled
+    from hirobot_sim.expert import plan
+    from hirobot_sim.scene import sample_layout
+    from hirobot_sim.tasks import make_task
+
+    layout = sample_layout("sandwich", 1000)
+    steps = plan(layout, make_task(layout, "everything"))
+    orders = {tuple(s[0] for s in shuffled(steps, np.random.default_rng(seed))) for seed in range(20)}
+    assert len(orders) > 1  # the fillings do move
+    for order in orders:
+        assert sorted(order) == sorted(s[0] for s in steps)
+        assert order[0] == "pick up one slice of bread" and order[-3] == "pick up one slice of bread"
+        assert order[-1] == "go back to home position"
+        for i, label in enumerate(order):  # each put right after its pick
+            if label.startswith("put"):
+                assert order[i - 1].startswith("pick up")
+    bussing = sample_layout("table_bussing", 1001)
+    steps = plan(bussing, make_task(bussing, "bus_all"))
+    picks = [s[2] for s in shuffled(steps, np.random.default_rng(3)) if s[1] == "pick"]
+    assert sorted(picks) == sorted(s[2] for s in steps if s[1] == "pick")
+    assert picks != [s[2] for s in steps if s[1] == "pick"]

@@ -4,6 +4,9 @@ For held-out seeds (layouts never seen in training: training uses seeds 0..N-1, 
 scripted task plan issues each atomic command in turn, like the paper's "expert human" high level;
 the policy executes it (a chunk every 0.2 s, receding horizon) until the skill's goal holds or its time
 runs out, then the next command follows. Reports per-skill success and whole-task progress.
+``--shuffle-order`` gives the objects in a random order instead of the plan's (farthest first, as in
+every demo): a high level may ask for any remaining object, so this measures whether the policy
+follows the command rather than the demos' habit.
 
   python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20
 """
@@ -65,16 +68,44 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     return False
 
 
+def shuffled(steps: list, rng: np.random.Generator) -> list:
+    """The plan with each run of independent (pick, place) pairs in a random order; bread and the basket
+    keep their places (a sandwich starts and ends with bread, the basket follows the shopping)."""
+    out, run = [], []
+
+    def flush():
+        for i in rng.permutation(len(run)):
+            out.extend(run[i])
+        run.clear()
+
+    i = 0
+    while i < len(steps):
+        step = steps[i]
+        if step[1] == "pick" and i + 1 < len(steps) and steps[i + 1][1] == "place" and step[2] != "basket" \
+                and "bread" not in step[0]:
+            run.append([step, steps[i + 1]])
+            i += 2
+            continue
+        flush()
+        out.append(step)
+        i += 1
+    flush()
+    return out
+
+
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
-                time_scale: float = 1.0) -> dict:
+                time_scale: float = 1.0, shuffle_order: bool = False) -> dict:
     """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit."""
     world = World(domain, seed)
     names = tasks_for(world.layout)
     task = task or names[seed % len(names)]
     spec = make_task(world.layout, task)
+    steps = plan(world.layout, spec)
+    if shuffle_order:
+        steps = shuffled(steps, np.random.default_rng(seed))
     skills = []
     failed_pick = None
-    for step in plan(world.layout, spec):
+    for step in steps:
         label, kind = step[0], step[1]
         if kind == "place" and step[2] == failed_pick:
             skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": False, "skipped": True})
@@ -116,12 +147,13 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=1000)
+    ap.add_argument("--shuffle-order", action="store_true", help="objects in a random order, not the plan's")
     ap.add_argument("--out", help="write per-episode results and the summary as JSON here")
     args = ap.parse_args(argv)
     runner = LowLevelRunner(args.checkpoint)
     episodes = []
     for i, seed in enumerate(range(args.first_seed, args.first_seed + args.episodes)):
-        episodes.append(run_episode(runner, args.domain, seed))
+        episodes.append(run_episode(runner, args.domain, seed, shuffle_order=args.shuffle_order))
         ok = sum(s["success"] for s in episodes[-1]["skills"])
         print(f"[{i + 1}/{args.episodes}] seed {seed} {episodes[-1]['task']}: progress {episodes[-1]['progress']:.2f}, "
               f"skills {ok}/{len(episodes[-1]['skills'])}", file=sys.stderr, flush=True)

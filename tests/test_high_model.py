@@ -325,3 +325,22 @@ def test_batched_text_features_equal_the_ones_computed_one_at_a_time():
     for t in texts:
         assert torch.allclose(user_features(t, cfg.user_tokens), alone[t][0], atol=1e-5)
         assert torch.allclose(sentence_features(t), alone[t][1], atol=1e-5)
+
+
+def test_the_user_sentence_token_ends_each_user_turn_and_brings_paraphrases_close():
+    from hirobot_high.data import sentence_features, user_features
+
+    turns = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["user", "hang on"]]
+    plain = encode_turns(turns, HiVLMConfig(vocab=(0,), **SMALL))
+    cfg = HiVLMConfig(vocab=(0,), user_sentence_token=True, **SMALL)
+    item = encode_turns(turns, cfg)
+    assert len(item["ctx"]) == len(plain["ctx"]) + 2  # one more token per user turn, none for the robot
+    last = len(user_features("hang on", cfg.user_tokens))
+    assert torch.equal(item["ctx"][-1], sentence_features("hang on"))
+    assert item["ctx_pos"][-1] == cfg.user_tokens and item["ctx_pos"][-3 - last] == cfg.user_tokens  # the first user turn's, before the robot's one token
+    # the pooled token puts a held-out phrasing nearest its meaning, not nearest a shared word
+    v = {t: sentence_features(t) for t in ("hang on", "hold on", "carry on", "that's all, no more")}
+    assert v["hang on"] @ v["hold on"] > max(v["hang on"] @ v["carry on"], v["hang on"] @ v["that's all, no more"])
+    model, model_cfg = make_model(user_sentence_token=True)
+    batch = collate([sample(model_cfg, turns, SKILLS[3], "")])
+    assert torch.isfinite(model(batch)[0]).all()

@@ -21,6 +21,9 @@ class HiVLMConfig:
       user_tokens: each user turn enters as up to this many contextual MiniLM token features
         (the words matter: "not the bowl"); robot utterances and commands enter as one pooled
         sentence-embedding token each.
+      user_sentence_token: each user turn also enters as its pooled sentence embedding, one more
+        token: MiniLM was trained so that paraphrases lie close there ("hang on" is nearest "hold on"),
+        which its token features alone do not give a model that saw a few phrasings.
       recent_commands: the latest issued commands also enter word by word (which object is in the
         gripper, where it goes), older ones as one token.
       max_turns: the most recent turns kept (the first user prompt is always kept).
@@ -56,6 +59,7 @@ class HiVLMConfig:
     image_grid: int = 5
     augment_shift: int = 8
     user_tokens: int = 20
+    user_sentence_token: bool = False
     recent_commands: int = 2
     max_turns: int = 14
     text_dim: int = 384

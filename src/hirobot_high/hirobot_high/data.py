@@ -314,10 +314,14 @@ def encode_turns(turns: list, cfg: HiVLMConfig) -> dict:
         ago = len(turns) - 1 - i
         words = who == "user" or i in recent  # the words matter: which object, which container
         x = user_features(text, cfg.user_tokens) if words else sentence_features(text)[None]
+        at = list(range(len(x)))
+        if who == "user" and cfg.user_sentence_token:
+            x = torch.cat([x, sentence_features(text)[None]])
+            at.append(cfg.user_tokens)
         feats.append(x)
         role += [ROLES[who]] * len(x)
         age += [ago] * len(x)
-        pos += list(range(len(x)))
+        pos += at
     if not feats:
         feats, role, age, pos = [torch.zeros(1, cfg.text_dim)], [ROLES["user"]], [0], [0]
     return {"ctx": torch.cat(feats), "ctx_role": torch.tensor(role), "ctx_age": torch.tensor(age),

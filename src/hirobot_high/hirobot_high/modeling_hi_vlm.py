@@ -114,7 +114,7 @@ class HiVLM(nn.Module):
         self.ctx_proj = nn.Linear(cfg.text_dim, d)
         self.role = nn.Embedding(len(ROLES), d)
         self.age = nn.Embedding(cfg.max_turns + 1, d)
-        self.ctx_position = nn.Embedding(cfg.user_tokens, d)
+        self.ctx_position = nn.Embedding(cfg.user_tokens + cfg.user_sentence_token, d)  # the sentence token last
         self.segment = nn.Parameter(torch.randn(3, d) * 0.02)      # image / conversation / answer
         # MiniLM's word vectors of the sub-vocabulary: inputs and (tied) outputs of the decoder
         self.register_buffer("word_vectors", torch.zeros(v, cfg.text_dim) if word_vectors is None else word_vectors.clone())
@@ -150,7 +150,7 @@ class HiVLM(nn.Module):
             img = torch.cat([img, self.scene_in(scene.sigmoid())[:, None] + self.segment[0]], dim=1)
         ctx = (self.ctx_proj(batch["ctx"]) + self.role(batch["ctx_role"])
                + self.age(batch["ctx_age"].clamp_max(self.cfg.max_turns))
-               + self.ctx_position(batch["ctx_pos"].clamp_max(self.cfg.user_tokens - 1)) + self.segment[1])
+               + self.ctx_position(batch["ctx_pos"].clamp_max(self.ctx_position.num_embeddings - 1)) + self.segment[1])
         seen = torch.ones(img.shape[:2], dtype=torch.bool, device=img.device)
         if self.training and self.cfg.image_dropout and self.scene_head is not None:
             hidden = torch.rand(img.shape[0], device=img.device) < self.cfg.image_dropout

@@ -19,6 +19,7 @@ import json
 import sys
 
 import numpy as np
+import torch
 
 from hirobot_sim.expert import plan
 from hirobot_sim.tasks import make_task, score_world, tasks_for
@@ -95,7 +96,9 @@ def shuffled(steps: list, rng: np.random.Generator) -> list:
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
                 time_scale: float = 1.0, shuffle_order: bool = False) -> dict:
-    """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit."""
+    """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit.
+    The flow's noise is seeded by the episode's seed, so a rerun repeats it."""
+    torch.manual_seed(seed)
     world = World(domain, seed)
     names = tasks_for(world.layout)
     task = task or names[seed % len(names)]

@@ -31,6 +31,7 @@ import sys
 import time
 
 import numpy as np
+import torch
 
 from hirobot_sim.expert import pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
@@ -138,7 +139,9 @@ def _low(domain: str, method: str = ""):
 
 def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
                 failures_dir: str | None = None) -> dict:
-    """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there."""
+    """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
+    The low level's noise is seeded by the episode's seed, so a rerun repeats it."""
+    torch.manual_seed(seed)
     world = World(domain, seed)
     layout = world.layout
     scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)

@@ -195,12 +195,27 @@ def _container_xml(c: ContainerSpec) -> str:
     return f'<body name="{c.id}" pos="{c.pos[0]} {c.pos[1]} {c.pos[2]}">{joint}{geoms}</body>'
 
 
+# Spoon, fork and chopsticks share one collision box (one grasp): what tells them apart is drawn
+# on top, massless and without contacts, so the physics is that of the plain box.
+_LOOKS = {  # (MJCF type, half-sizes, position in the body)
+    "spoon": [("box", (0.04, 0.005, 0.006), (-0.02, 0, -0.002)), ("ellipsoid", (0.022, 0.016, 0.007), (0.035, 0, -0.001))],
+    "fork": [("box", (0.035, 0.005, 0.006), (-0.025, 0, -0.002)), ("box", (0.005, 0.015, 0.006), (0.013, 0, -0.002)),
+             *[("box", (0.022, 0.003, 0.006), (0.04, y, -0.002)) for y in (-0.012, 0.0, 0.012)]],
+    "chopsticks": [("box", (0.07, 0.004, 0.007), (0, y, -0.001)) for y in (-0.008, 0.008)],
+}
+
+
 def _object_xml(o: ObjectSpec) -> str:
     k = o.kind_info
     size = " ".join(str(s) for s in k.size)
+    looks = _LOOKS.get(k.name, [])
+    # a kind with a drawn look hides its box (alpha 0) behind it
+    alpha = 0.0 if looks else 1.0
+    drawn = "".join(f'<geom type="{t}" size="{" ".join(map(str, sz))}" pos="{" ".join(map(str, pos))}" '
+                    f'rgba="{_rgba(o.color)}" mass="0" contype="0" conaffinity="0"/>' for t, sz, pos in looks)
     return (f'<body name="{o.id}" pos="{o.pos[0]} {o.pos[1]} {o.pos[2]}" euler="0 0 {o.yaw}"><freejoint/>'
-            f'<geom type="{k.shape}" size="{size}" rgba="{_rgba(o.color)}" mass="0.05" friction="1 0.01 0.001" '
-            f'condim="4"/></body>')
+            f'<geom type="{k.shape}" size="{size}" rgba="{_rgba(o.color, alpha)}" mass="0.05" friction="1 0.01 0.001" '
+            f'condim="4"/>{drawn}</body>')
 
 
 @dataclass(frozen=True)

@@ -187,3 +187,35 @@ def test_validation_rejects_bad_chunks_and_clamps_limits():
             validate_chunk(data, h, d, 2, period, LOW, HIGH)
     clamped, note = validate_chunk(np.array([0, 5, 0, 0, -3, 0]), 3, 2, 2, 0.02, LOW, HIGH)
     assert clamped.max() == 1.0 and clamped.min() == -1.0 and "clamped" in note
+
+
+def test_utensils_look_apart_but_weigh_and_collide_as_their_box():
+    """Spoon, fork and chopsticks share a collision box of nearly one size: their drawn looks tell
+    them apart in the image and change nothing in the physics."""
+    import mujoco
+
+    seed = next(s for s in range(1000, 1100) if {"fork", "chopsticks"} <= {o.kind for o in sample_layout("table_bussing", s).objects})
+    world = World("table_bussing", seed)
+    m = world.model
+    for o in world.layout.objects:
+        body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.id)
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
+        colliding = [g for g in geoms if m.geom_contype[g] or m.geom_conaffinity[g]]
+        assert len(colliding) == 1 and abs(m.body_mass[body] - 0.05) < 1e-9, o.kind
+        drawn = [g for g in geoms if g not in colliding]
+        assert bool(drawn) == (o.kind in ("spoon", "fork", "chopsticks")), o.kind
+        assert all(m.geom_rgba[g][3] == 1.0 for g in drawn) and (not drawn or m.geom_rgba[colliding[0]][3] == 0.0)
+    drawn_look = world.render("front").astype(int)
+    for g in range(m.ngeom):  # back to the plain boxes
+        if m.geom_bodyid[g] in [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.id) for o in world.layout.objects]:
+            m.geom_rgba[g][3] = 1.0 if m.geom_contype[g] else 0.0
+    plain = world.render("front").astype(int)
+    camera = next(c for c in FIXED_CAMERAS["table_bussing"] if c.name == "front")
+    changed = np.abs(drawn_look - plain).max(axis=-1) > 40
+    assert 0 < changed.mean() < 0.02                      # a few pixels, where the utensils lie
+    for o in world.layout.objects:
+        if o.kind in ("fork", "chopsticks"):
+            u, v = project_to_camera(camera, np.asarray(o.pos))
+            x, y = int((u + 1) / 2 * plain.shape[1]), int((v + 1) / 2 * plain.shape[0])
+            assert changed[max(0, y - 8):y + 8, max(0, x - 8):x + 8].sum() > 8, o.kind
+    world.close()

@@ -197,8 +197,9 @@ def test_utensils_look_apart_but_weigh_and_collide_as_their_box():
     seed = next(s for s in range(1000, 1100) if {"fork", "chopsticks"} <= {o.kind for o in sample_layout("table_bussing", s).objects})
     world = World("table_bussing", seed)
     m = world.model
+    bodies = {o.id: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.id) for o in world.layout.objects}
     for o in world.layout.objects:
-        body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.id)
+        body = bodies[o.id]
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
         colliding = [g for g in geoms if m.geom_contype[g] or m.geom_conaffinity[g]]
         assert len(colliding) == 1 and abs(m.body_mass[body] - 0.05) < 1e-9, o.kind
@@ -207,7 +208,7 @@ def test_utensils_look_apart_but_weigh_and_collide_as_their_box():
         assert all(m.geom_rgba[g][3] == 1.0 for g in drawn) and (not drawn or m.geom_rgba[colliding[0]][3] == 0.0)
     drawn_look = world.render("front").astype(int)
     for g in range(m.ngeom):  # back to the plain boxes
-        if m.geom_bodyid[g] in [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.id) for o in world.layout.objects]:
+        if m.geom_bodyid[g] in bodies.values():
             m.geom_rgba[g][3] = 1.0 if m.geom_contype[g] else 0.0
     plain = world.render("front").astype(int)
     camera = next(c for c in FIXED_CAMERAS["table_bussing"] if c.name == "front")

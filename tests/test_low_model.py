@@ -84,6 +84,34 @@ def test_flow_matching_loss_decreases_on_a_tiny_overfit_set():
     assert last < 0.5 * first, (first, last)
 
 
+def test_guided_sampling_keeps_the_mode_of_the_chunk_under_way():
+    """One observation, two demonstrated chunks (all +1 or all -1: go left or go right). Fresh samples
+    take either; started from the rest of a +1 chunk, every sample stays +1, in half the steps."""
+    torch.manual_seed(0)
+    cfg = FlowVLAConfig(**{**SMALL, "relative_action_dims": ()})
+    model = FlowVLA(cfg)
+    obs = batch(cfg, b=1)
+    obs = {k: v.expand(32, *v.shape[1:]).clone() for k, v in obs.items()}
+    sign = torch.where(torch.arange(32) % 2 == 0, 1.0, -1.0)
+    obs["actions"] = sign[:, None, None].expand(32, cfg.horizon, cfg.action_dim).clone()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    for _ in range(200):
+        loss, _ = model(obs)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    calls = []
+    model.velocity = lambda *a, real=model.velocity: calls.append(1) or real(*a)
+    fresh = model.predict_action_chunk(obs).mean((1, 2))
+    assert (fresh > 0.5).sum() >= 4 and (fresh < -0.5).sum() >= 4, fresh  # both modes
+    calls.clear()
+    guide = torch.ones(32, cfg.horizon, cfg.action_dim)
+    guided = model.predict_action_chunk(obs, guide=guide, guide_time=0.5).mean((1, 2))
+    assert (guided > 0.5).all(), guided
+    assert len(calls) == cfg.num_steps // 2
+
+
 def test_keypoint_loss_teaches_the_map_to_find_the_named_spot():
     """Two commands, two target pixels on the same image: after training on the keypoint loss alone,
     the supervised map's expected position follows the command (what FiLM + the loss are for)."""

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -70,6 +71,41 @@ def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(de
     expected = project_to_camera(fixed_camera("table_bussing", "front"), obj.pos)
     assert sample["target_pixel_valid"] and torch.allclose(sample["target_pixel"], torch.tensor(expected, dtype=torch.float32))
     assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(obj.pos, dtype=torch.float32))
+
+
+def test_wrist_camera_samples_point_at_the_named_object_where_the_camera_saw_it(demos):
+    """The wrist pixel comes from forward kinematics of the recorded joint state: in the recorded wrist
+    image it lands on the object the pick names (its color), and once the gripper has closed it is gone."""
+    from hirobot_low.data import IMAGE_EVERY, ChunkSamples
+    from hirobot_sim.catalog import COLORS
+    from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.scene import sample_layout
+
+    PALE = {"white", "beige", "gray"}  # not told apart from the table by color
+    ep = DemoDataset(demos).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("front", "wrist"), "keypoint_camera": "front",
+                           "wrist_keypoint_cameras": ("wrist",)})
+    data = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
+    layout = sample_layout("table_bussing", ep.seed)
+    checked = 0
+    for pick in (s for s in ep.segments if s["label"].startswith("pick up")):
+        obj = next(o for o in layout.objects if pick["label"] == f"pick up the {o.color} {o.kind}")
+        if obj.color in PALE:
+            continue
+        k = pick["start"] + (pick["end"] - pick["start"]) // 3    # approaching: the object in view, not yet held
+        k -= k % IMAGE_EVERY
+        sample = data[data.index.index((0, k))]
+        assert sample["wrist_pixel"].shape == (1, 2) and sample["wrist_pixel_valid"].tolist() == [True]
+        image = ep.images["wrist"][k // IMAGE_EVERY].astype(float) / 255.0
+        x, y = ((sample["wrist_pixel"][0].numpy() + 1) / 2 * image.shape[0]).astype(int)
+        seen = image[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1, 3).mean(0)
+        colors = {o.color for o in layout.objects} | {"white"}  # white: the table
+        nearest = min(colors, key=lambda c: np.linalg.norm(np.asarray(COLORS[c]) - seen))
+        assert nearest == obj.color, (pick["label"], seen)
+        closed = next(j for j in range(pick["start"], pick["end"]) if ep.state[j, 6] > 0.5)
+        assert data[data.index.index((0, closed))]["wrist_pixel_valid"].tolist() == [False]
+        checked += 1
+    assert checked >= 1
 
 
 def test_flat_synthetic_samples_swap_the_command_for_user_words_that_lead_to_the_skill(demos):

@@ -43,6 +43,11 @@ class FlowVLAConfig:
         commanded object (or destination) is, to find that object ("" for none). This is the direct
         signal that teaches the FiLM-conditioned encoder which object the words name; keypoint_loss_weight
         weighs it. Training only, like the target loss.
+      wrist_keypoint_cameras: cameras on an arm whose first keypoint map gets the same loss, the object's
+        pixel found from where the camera was (forward kinematics of the joint state at that frame).
+        The fixed camera sees the table from across it, a few pixels per object; the wrist camera sees
+        the object grow under the gripper, the signal a descent needs (measured: picks that failed got
+        within 2 cm in x-y above the object, then drifted 3-6 cm off on the way down).
       segment_start_boost, segment_start_steps: training samples from the first ``segment_start_steps``
         control steps of every skill segment are drawn ``1 + segment_start_boost`` times as often. There
         the arm stands still and only the words and the image say where to go; everywhere else,
@@ -79,6 +84,7 @@ class FlowVLAConfig:
     goal_conditioning: bool = True
     keypoint_camera: str = ""
     keypoint_loss_weight: float = 1.0
+    wrist_keypoint_cameras: tuple = ()
     segment_start_boost: int = 3
     segment_start_steps: int = 25
     text_dim: int = 384
@@ -99,10 +105,15 @@ class FlowVLAConfig:
         self.cameras = tuple(self.cameras)
         self.betas = tuple(self.betas)
         self.relative_action_dims = tuple(int(i) for i in self.relative_action_dims)
+        self.wrist_keypoint_cameras = tuple(self.wrist_keypoint_cameras)
         if any(not 0 <= i < min(self.action_dim, self.state_dim) for i in self.relative_action_dims):
             raise ValueError(f"relative_action_dims {self.relative_action_dims} must index both action and state")
         if self.keypoint_camera and (self.keypoint_camera not in self.cameras or not self.keypoints):
             raise ValueError(f"keypoint_camera {self.keypoint_camera!r} must be one of cameras {self.cameras} and keypoints > 0")
+        if any(c not in self.cameras or c == self.keypoint_camera for c in self.wrist_keypoint_cameras) or \
+                (self.wrist_keypoint_cameras and not self.keypoints):
+            raise ValueError(f"wrist_keypoint_cameras {self.wrist_keypoint_cameras} must be cameras {self.cameras} "
+                             "other than keypoint_camera, with keypoints > 0")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if not 0 < self.state_dim <= self.max_state_dim:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import fixed_camera, project_to_camera
+from hirobot_sim.scene import ARM_JOINTS, fixed_camera, project_point, project_to_camera
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -64,6 +64,8 @@ class ChunkSamples(torch.utils.data.Dataset):
         self.words_share, self.rng = words_share, np.random.default_rng(seed)
         self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
         self.words = []  # per episode: [(start, end, [texts])]
+        self.wrist_poses = []  # per episode: [(positions (F, 3), rotations (F, 3, 3), fovy)] per wrist keypoint camera
+        kinematics = None
         for e, ep in enumerate(episodes):
             missing = [c for c in cfg.cameras if c not in ep.images]
             if missing:
@@ -78,6 +80,12 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.labels.append(ep.labels)
             self.targets.append(skill_targets(ep))
             self.words.append(words(ep) if words is not None else [])
+            if cfg.wrist_keypoint_cameras:
+                if kinematics is None:
+                    from hirobot_sim.world import World
+                    kinematics = World(ep.domain, ep.seed, render=False)  # the robot is the same in every layout
+                frame_states = ep.state[np.minimum(np.arange(len(self.images[-1])) * IMAGE_EVERY, ep.num_steps - 1)]
+                self.wrist_poses.append([kinematics.camera_poses(frame_states, c) for c in cfg.wrist_keypoint_cameras])
             self.index += [(e, k) for k in range(ep.num_steps)]
             for seg in ep.segments:  # see FlowVLAConfig.segment_start_boost
                 start = seg["start"]
@@ -121,6 +129,17 @@ class ChunkSamples(torch.utils.data.Dataset):
         frame = min(k // IMAGE_EVERY, len(self.images[e]) - 1)
         xyz = self.targets[e].get(self.labels[e][k])
         state = self.states[e][k]
+        wrist = {}
+        if self.cfg.wrist_keypoint_cameras:
+            # a pick's object is only where it lay until the gripper closes on it
+            grasping = self.labels[e][k].startswith("pick") and \
+                any(state[a * (ARM_JOINTS + 1) + ARM_JOINTS] > 0.5 for a in range(len(state) // (ARM_JOINTS + 1)))
+            pixels = [project_point(pos[frame], rot[frame], fovy, xyz) if xyz is not None and not grasping else None
+                      for pos, rot, fovy in self.wrist_poses[e]]
+            ok = [p is not None and bool(np.all(np.abs(p) < 1.0)) for p in pixels]
+            wrist = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(pixels, ok)]),
+                                                 dtype=torch.float32),
+                     "wrist_pixel_valid": torch.tensor(ok)}
         if xyz is not None and len(state) >= 17:  # mobile base: the point in the base's frame
             bx, by, yaw = state[14:17]
             dx, dy = xyz[0] - bx, xyz[1] - by
@@ -135,4 +154,4 @@ class ChunkSamples(torch.utils.data.Dataset):
                 "text": self.text_table[self.command_text(e, k)],
                 "state": torch.from_numpy(self.states[e][k]),
                 "actions": torch.from_numpy(chunk),
-                "action_valid": torch.from_numpy(valid)}
+                "action_valid": torch.from_numpy(valid), **wrist}

@@ -161,6 +161,9 @@ class FlowVLA(nn.Module):
       state      (B, state_dim)      joint state (raw units)
       actions    (B, H, action_dim)  target chunk (raw units), training only
       action_valid (B, H) bool       False for steps past the episode end, training only
+    and, for the auxiliary losses (training only): target_xyz (B, 3) / target_valid (B,), target_pixel
+    (B, 2) / target_pixel_valid (B,) in the keypoint camera, wrist_pixel (B, N_wrist, 2) /
+    wrist_pixel_valid (B, N_wrist) in the wrist keypoint cameras; pixels as (x, y) in [-1, 1].
     """
 
     def __init__(self, cfg: FlowVLAConfig):
@@ -288,18 +291,39 @@ class FlowVLA(nn.Module):
             kp_loss = (ce * ok).sum() / ok.sum().clamp_min(1.0)
             info["keypoint_loss"] = float(kp_loss.detach())
             loss = loss + self.cfg.keypoint_loss_weight * kp_loss
+        if "wrist_pixel" in batch and self.cfg.wrist_keypoint_cameras and self.cfg.keypoint_loss_weight:
+            cams = [self.cfg.cameras.index(c) for c in self.cfg.wrist_keypoint_cameras]
+            logits = keypoint_logits[:, cams, 0].flatten(0, 1)       # (B * N_wrist, h, w)
+            ce = heatmap_cross_entropy(logits, batch["wrist_pixel"].flatten(0, 1))
+            ok = batch["wrist_pixel_valid"].flatten().float()
+            wrist_loss = (ce * ok).sum() / ok.sum().clamp_min(1.0)
+            info["wrist_keypoint_loss"] = float(wrist_loss.detach())
+            loss = loss + self.cfg.keypoint_loss_weight * wrist_loss
         return loss, info
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Sample a chunk: (B, H, action_dim) in raw units. Prefix computed once, then Euler steps."""
+    def predict_action_chunk(self, batch: dict, noise: torch.Tensor | None = None, guide: torch.Tensor | None = None,
+                             guide_time: float = 0.5) -> torch.Tensor:
+        """Sample a chunk: (B, H, action_dim) in raw units. Prefix computed once, then Euler steps.
+
+        ``guide`` (B, H, action_dim) raw actions, the rest of the chunk being executed (padded to H):
+        the flow then starts at time ``guide_time`` from it, noised to that time, instead of at 1 from
+        pure noise (and takes that share of the steps). A fresh sample every replan can land in another
+        mode of the demos (descend now / adjust first), and alternating modes dither; started near the
+        plan under way, the chunk keeps its mode and corrects it from the new observation."""
         b = batch["state"].shape[0]
         cache = self.encode_prefix(batch)
         x = noise if noise is not None else torch.randn(b, self.cfg.horizon, self.cfg.max_action_dim)
         x = x * self.action_mask
-        dt = -1.0 / self.cfg.num_steps
-        for i in range(self.cfg.num_steps):
-            t = torch.full((b,), 1.0 + i * dt)
+        start, steps = 1.0, self.cfg.num_steps
+        if guide is not None:
+            steps = max(1, round(guide_time * self.cfg.num_steps))
+            start = steps / self.cfg.num_steps
+            a = self.normalize_actions(self.to_relative(guide, batch["state"])) * self.action_mask
+            x = start * x + (1 - start) * a
+        dt = -start / steps
+        for i in range(steps):
+            t = torch.full((b,), start + i * dt)
             x = x + dt * self.velocity(x, t, cache)
         return self.from_relative(self.unnormalize_actions(x), batch["state"])
 

@@ -28,8 +28,10 @@ class LowLevelRunner:
             self._text[command] = shared_encoder()([command])[0]
         return self._text[command]
 
-    def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None) -> tuple[np.ndarray, float]:
-        """(H, action_dim) actions and the inference time in seconds. Raises ValueError for bad input."""
+    def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None,
+              guide: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """(H, action_dim) actions and the inference time in seconds. ``guide``: the rest of the chunk
+        under way, (<= H, action_dim) (FlowVLA.predict_action_chunk). Raises ValueError for bad input."""
         state = np.asarray(state, dtype=np.float32)[: self.cfg.state_dim]
         if state.shape != (self.cfg.state_dim,):
             raise ValueError(f"joint state has {state.size} values, the policy needs {self.cfg.state_dim}")
@@ -38,5 +40,9 @@ class LowLevelRunner:
         t0 = time.perf_counter()
         batch = {"images": image_tensor(images, self.cfg.cameras, self.cfg.image_size),
                  "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
-        actions = self.model.predict_action_chunk(batch, noise)[0].numpy()
+        if guide is not None:
+            guide = np.asarray(guide, np.float32)
+            guide = np.concatenate([guide, np.repeat(guide[-1:], self.cfg.horizon - len(guide), axis=0)])
+            guide = torch.from_numpy(guide[: self.cfg.horizon])[None]
+        actions = self.model.predict_action_chunk(batch, noise, guide)[0].numpy()
         return actions, time.perf_counter() - t0

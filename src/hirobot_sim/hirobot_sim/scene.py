@@ -255,12 +255,19 @@ def project_to_camera(cam: FixedCamera, xyz) -> np.ndarray | None:
     x_axis /= np.linalg.norm(x_axis)
     y_axis -= x_axis * (x_axis @ y_axis)
     y_axis /= np.linalg.norm(y_axis)
-    rel = np.asarray(xyz, float) - np.array(cam.pos)
-    depth = -(rel @ np.cross(x_axis, y_axis))  # MuJoCo cameras look along -z
+    return project_point(cam.pos, np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], axis=1), cam.fovy, xyz)
+
+
+def project_point(cam_pos, cam_rot, fovy: float, xyz) -> np.ndarray | None:
+    """A point (3,) -> its image position as in ``project_to_camera``, for a camera at ``cam_pos`` (3,)
+    whose rotation ``cam_rot`` (3, 3) has MuJoCo's columns: image right, image up, backward."""
+    rot = np.asarray(cam_rot, float)
+    rel = np.asarray(xyz, float) - np.asarray(cam_pos, float)
+    depth = -(rel @ rot[:, 2])  # MuJoCo cameras look along -z
     if depth <= 1e-6:
         return None
-    scale = np.tan(np.radians(cam.fovy) / 2) * depth
-    return np.array([(rel @ x_axis) / scale, -(rel @ y_axis) / scale])
+    scale = np.tan(np.radians(fovy) / 2) * depth
+    return np.array([(rel @ rot[:, 0]) / scale, -(rel @ rot[:, 1]) / scale])
 
 
 def scene_xml(lay: Layout) -> str:

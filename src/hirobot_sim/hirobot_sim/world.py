@@ -106,6 +106,30 @@ class World:
     def position(self, name: str) -> np.ndarray:
         return self.data.xpos[self.body[name]] if name in self.body else self.data.xpos[self.model.body(name).id]
 
+    def camera_poses(self, states: np.ndarray, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """Where a camera was at each joint state (T, S) in ``state``'s layout, by forward kinematics
+        (a wrist camera moves with its arm): positions (T, 3), rotations (T, 3, 3) with MuJoCo's
+        columns (image right, image up, backward), and its fovy. The world's own state is kept."""
+        cam = self.model.camera(camera).id
+        qpos = self.data.qpos.copy()
+        pos, rot = np.empty((len(states), 3)), np.empty((len(states), 3, 3))
+        for t, s in enumerate(np.asarray(states, float)):
+            for k in range(len(self.arms)):
+                self.data.qpos[self.arm_qpos[k]] = s[k * (ARM_JOINTS + 1):k * (ARM_JOINTS + 1) + ARM_JOINTS]
+            if self.layout.mobile:
+                self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[len(self.arms) * (ARM_JOINTS + 1):][:3]
+            self._camera_kinematics()
+            pos[t], rot[t] = self.data.cam_xpos[cam], self.data.cam_xmat[cam].reshape(3, 3)
+        self.data.qpos[:] = qpos
+        self._camera_kinematics()
+        return pos, rot, float(self.model.cam_fovy[cam])
+
+    def _camera_kinematics(self) -> None:
+        """Body and camera poses from qpos: cameras are posed by mj_camlight, not mj_kinematics."""
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
     def grip_position(self, arm: int) -> np.ndarray:
         return self.data.site_xpos[self.grip_site[arm]].copy()
 

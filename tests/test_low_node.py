@@ -82,6 +82,41 @@ def test_runner_refuses_nan_and_short_states(tmp_path):
     assert runner.chunk(odd, np.zeros(7), "pick up the cup")[0].shape == (10, 7)
 
 
+def test_runner_continues_the_chunk_under_way_only_for_the_same_command():
+    """The shipped policy on a real scene: a chunk made after 5 executed rows, under the same command,
+    is guided by the rest of the last one; a new command, or no count of executed rows, starts fresh
+    (the same noise then gives exactly the unguided chunk)."""
+    import torch
+
+    from hirobot_low.policy import LowLevelRunner
+    from hirobot_sim.world import World
+
+    runner = LowLevelRunner("checkpoints/low_table_bussing")
+    fresh = LowLevelRunner("checkpoints/low_table_bussing", guide_time=0.0)
+    world = World("table_bussing", 1000)
+    images, state = world.images(runner.cfg.cameras), world.state()
+    world.close()
+    pick = f"pick up the {world.layout.objects[0].color} {world.layout.objects[0].kind}"
+    gen = torch.Generator().manual_seed(0)
+    noises = [torch.randn(1, runner.cfg.horizon, runner.cfg.max_action_dim, generator=gen) for _ in range(6)]
+    guided_gap, fresh_gap = [], []
+    for noise in noises:
+        first, _ = runner.chunk(images, state, pick)
+        rest = np.concatenate([first[5:], np.repeat(first[-1:], 5, axis=0)])
+        guided, _ = runner.chunk(images, state, pick, noise=noise, executed=5)
+        unguided, _ = fresh.chunk(images, state, pick, noise=noise, executed=5)
+        guided_gap.append(np.abs(guided - rest).mean())
+        fresh_gap.append(np.abs(unguided - rest).mean())
+    assert np.mean(guided_gap) < 0.5 * np.mean(fresh_gap), (guided_gap, fresh_gap)
+    # another command, or no executed count: the fresh chunk, bit for bit
+    other = "put the napkin in the trash bin"
+    for command, executed in ((other, 5), (pick, None)):
+        runner.chunk(images, state, pick)
+        a, _ = runner.chunk(images, state, command, noise=noises[0], executed=executed)
+        b, _ = fresh.chunk(images, state, command, noise=noises[0])
+        assert np.array_equal(a, b)
+
+
 def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     from hirobot_low.evaluate import run_episode, summarize
     from hirobot_low.policy import LowLevelRunner

@@ -14,6 +14,7 @@ low_level:
     rate: 10.0                # chunks per second
     threads: 1                # torch threads
     max_image_age: 0.5        # seconds; older camera frames count as missing
+    guide_time: 0.5           # each chunk starts from the rest of the last one at this flow time; 0: fresh chunks
 
 high_level:
   ros__parameters:

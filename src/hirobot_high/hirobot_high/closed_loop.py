@@ -3,7 +3,7 @@
 For each domain, method and held-out seed (1000+), a scenario's prompt starts the episode and its
 interjections arrive at set times (negative tasks, additions, stop, pause/continue). The loop runs
 the system as the ROS graph does, in simulated time: the high level every 1 s and at once on user
-words, the low level a chunk every 0.2 s, the robot at 50 Hz. Scored:
+words, the low level a chunk every 0.1 s, the robot at 50 Hz. Scored:
   IA  every high-level prediction: is its command consistent with the words so far and the state?
       (intent.acceptable_commands, on the state read from the simulator)
   TP  the scorer's task progress on the task the words asked for (before any "that's all": stopping
@@ -44,7 +44,7 @@ from .intent import HOME, IntentError, acceptable_commands, apply_intent, natura
 METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "flat_synth", "hi_robot_no_synth")
 FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words go to the low level
 HIGH_PERIOD_S = 1.0
-CHUNK_EVERY = 10          # control steps per low-level chunk (0.2 s)
+CHUNK_EVERY = 5           # control steps per low-level chunk (0.1 s: the node's 10 Hz)
 ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
 LOW_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}" for d in DOMAINS}
 FLAT_SYNTH_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}_flat_synth" for d in DOMAINS}
@@ -188,8 +188,9 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 commands.append(d.command)
                 row = CHUNK_EVERY  # a new command is acted on at once
             command, last_high, trigger = d.command, t, False
-        if row >= CHUNK_EVERY:
-            chunk, _ = low.chunk(world.images(low.cfg.cameras), world.state(), command)
+        if row >= CHUNK_EVERY:  # guided by the chunk under way while the command stays (LowLevelRunner)
+            chunk, _ = low.chunk(world.images(low.cfg.cameras), world.state(), command,
+                                 executed=None if chunk is None else row)
             row = 0
         world.step(np.clip(chunk[row], lo, hi))
         row += 1

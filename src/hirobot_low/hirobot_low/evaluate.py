@@ -2,7 +2,7 @@
 
 For held-out seeds (layouts never seen in training: training uses seeds 0..N-1, evaluation 1000+), the
 scripted task plan issues each atomic command in turn, like the paper's "expert human" high level;
-the policy executes it (a chunk every 0.2 s, receding horizon) until the skill's goal holds or its time
+the policy executes it (a chunk every 0.1 s, receding horizon, each guided by the last) until the skill's goal holds or its time
 runs out, then the next command follows. Reports per-skill success and whole-task progress.
 ``--shuffle-order`` gives the objects in a random order instead of the plan's (farthest first, as in
 every demo): a high level may ask for any remaining object, so this measures whether the policy
@@ -27,7 +27,7 @@ from hirobot_sim.world import CONTROL_HZ, World
 
 from .policy import LowLevelRunner
 
-REPLAN_EVERY = 10           # control steps executed from each chunk (0.2 s at 50 Hz)
+REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 50 Hz: the node's 10 Hz)
 TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 8.0, "home": 3.0}
 PICK_ATTEMPTS = 2
 
@@ -59,8 +59,10 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     """Let the policy act on one command until its goal holds or its time is up."""
     steps_left = max(1, int(TIME_LIMIT[step[1]] * time_scale * CONTROL_HZ))
     low, high = world.action_limits()
+    executed = None  # the first chunk of a command starts fresh, the next continue it
     while steps_left > 0:
-        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0])
+        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0], executed=executed)
+        executed = REPLAN_EVERY
         for a in actions[:REPLAN_EVERY]:
             world.step(np.clip(a, low, high))
             steps_left -= 1

@@ -2,7 +2,8 @@
 
 Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/joint_states and
 /hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
-A new command triggers an inference at once. Missing cameras, odd image sizes or encodings and
+A new command triggers an inference at once; under the same command each chunk is guided by the
+rest of the previous one (parameter ``guide_time``, 0: off; LowLevelRunner). Missing cameras, odd image sizes or encodings and
 NaN states are logged and skipped; the node keeps running. Logs chunk latency p50/p95 every 10 s.
 """
 
@@ -21,7 +22,7 @@ from hirobot_common import topics
 from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, Command
 
-from .policy import LowLevelRunner
+from .policy import GUIDE_TIME, LowLevelRunner
 
 CONTROL_PERIOD = 0.02  # the robot bridge executes chunks at 50 Hz
 
@@ -33,15 +34,18 @@ class LowLevelNode(Node):
         self.declare_parameter("rate", 10.0)
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 0.5)
+        self.declare_parameter("guide_time", GUIDE_TIME)
         p = self.get_parameter
         checkpoint = pathlib.Path(p("checkpoint").value)
         if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
             checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint  # the checkpoints shipped in the repo
-        self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value))
+        self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value),
+                                     guide_time=float(p("guide_time").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None
         self.command: Command | None = None
+        self.last_stamp: float | None = None  # joint-state time of the latest chunk: its row 0
         self.latencies: list[float] = []
         self._throttle = Throttle()
         sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -83,9 +87,12 @@ class LowLevelNode(Node):
             self.warn("cam", f"no recent image from {', '.join(stale)}: no chunk")
             return
         stamp, state = self.state
+        t = stamp.sec + stamp.nanosec * 1e-9
+        # the rows of the latest chunk the robot has played since: the new chunk continues from there
+        executed = None if self.last_stamp is None or t < self.last_stamp else round((t - self.last_stamp) / CONTROL_PERIOD)
         try:
             actions, seconds = self.runner.chunk({c: self.images[c][1] for c in self.runner.cfg.cameras}, state,
-                                                 self.command.skill)
+                                                 self.command.skill, executed=executed)
         except (ValueError, KeyError) as exc:
             self.warn("input", f"no chunk: {exc}")
             return
@@ -97,6 +104,7 @@ class LowLevelNode(Node):
                           command=self.command.skill)
         msg.header.stamp = stamp
         self.pub.publish(msg)
+        self.last_stamp = t
         self.latencies.append(seconds)
 
     def report(self) -> None:

@@ -14,13 +14,21 @@ from .checkpoint import load_policy
 from .data import image_tensor
 
 
+GUIDE_TIME = 0.5  # flow time a guided chunk starts at (FlowVLA.predict_action_chunk); 0: every chunk fresh
+
+
 class LowLevelRunner:
-    def __init__(self, checkpoint: str, threads: int = 1):
+    """``guide_time``: replanning under the same command starts each chunk from the rest of the previous
+    one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09)."""
+
+    def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_policy(checkpoint)
         self.cfg = self.model.cfg
+        self.guide_time = guide_time
         self._text: dict[str, torch.Tensor] = {}
+        self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
 
     def text(self, command: str) -> torch.Tensor:
         if command not in self._text:
@@ -29,9 +37,10 @@ class LowLevelRunner:
         return self._text[command]
 
     def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None,
-              guide: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """(H, action_dim) actions and the inference time in seconds. ``guide``: the rest of the chunk
-        under way, (<= H, action_dim) (FlowVLA.predict_action_chunk). Raises ValueError for bad input."""
+              executed: int | None = None) -> tuple[np.ndarray, float]:
+        """(H, action_dim) actions and the inference time in seconds. ``executed``: rows of the latest
+        chunk the robot has run since it was made; given, under the same command, the new chunk is
+        guided by that chunk's rest. Raises ValueError for bad input."""
         state = np.asarray(state, dtype=np.float32)[: self.cfg.state_dim]
         if state.shape != (self.cfg.state_dim,):
             raise ValueError(f"joint state has {state.size} values, the policy needs {self.cfg.state_dim}")
@@ -40,9 +49,11 @@ class LowLevelRunner:
         t0 = time.perf_counter()
         batch = {"images": image_tensor(images, self.cfg.cameras, self.cfg.image_size),
                  "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
-        if guide is not None:
-            guide = np.asarray(guide, np.float32)
-            guide = np.concatenate([guide, np.repeat(guide[-1:], self.cfg.horizon - len(guide), axis=0)])
-            guide = torch.from_numpy(guide[: self.cfg.horizon])[None]
-        actions = self.model.predict_action_chunk(batch, noise, guide)[0].numpy()
+        guide = None
+        if self.guide_time and executed is not None and self._last is not None and self._last[0] == command \
+                and 0 <= executed < self.cfg.horizon:
+            rest = self._last[1][executed:]
+            guide = torch.from_numpy(np.concatenate([rest, np.repeat(rest[-1:], executed, axis=0)]))[None]
+        actions = self.model.predict_action_chunk(batch, noise, guide, self.guide_time)[0].numpy()
+        self._last = (command, actions)
         return actions, time.perf_counter() - t0

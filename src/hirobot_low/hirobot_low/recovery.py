@@ -45,9 +45,10 @@ def policy_prelude(runner: LowLevelRunner, rng: np.random.Generator, pick_share:
         run_task(world, spec, rng, primitive_prob=0.0, stop=k, stack=stack)
         seconds = float(rng.uniform(*POLICY_SECONDS))
         low, high = world.action_limits()
-        left = int(seconds * CONTROL_HZ)
+        left, executed = int(seconds * CONTROL_HZ), None
         while left > 0:
-            actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), steps[k][0])
+            actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), steps[k][0], executed=executed)
+            executed = REPLAN_EVERY
             for a in actions[:min(REPLAN_EVERY, left)]:
                 world.step(np.clip(a, low, high))
             left -= REPLAN_EVERY

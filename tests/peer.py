@@ -242,7 +242,8 @@ def listen(args) -> int:
                 row.update(text=msg.text, command_seq=msg.command_seq)
             elif args.type == "hirobot_msgs/msg/ActionChunk":
                 row.update(horizon=msg.horizon, action_dim=msg.action_dim, size=len(msg.data), command=msg.command,
-                           finite=bool(np.isfinite(np.asarray(msg.data)).all()))
+                           finite=bool(np.isfinite(np.asarray(msg.data)).all()), data=list(msg.data),
+                           stamp=msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
             out.write(json.dumps(row) + "\n")
         qos = QoSProfile(depth=1000)
         if args.best_effort:

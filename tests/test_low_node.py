@@ -44,6 +44,40 @@ def test_node_publishes_chunks_for_real_images_and_switches_command(spawn, tmp_p
     assert rows(out)[-1]["command"] == "go back to home position"
 
 
+def test_node_continues_the_chunk_under_way(spawn, tmp_path):
+    """Under one command each chunk starts from the rows of the last one not yet played (counted from
+    the joint-state stamps), so it lies nearer them than a fresh chunk does (guide_time 0)."""
+    ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
+    spawn(BRIDGE, "bridge").wait_for("episode: table_bussing")
+    gaps = {}
+    for guide_time in (0.5, 0.0):
+        low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}",
+                     "-p", f"guide_time:={guide_time}"], f"low{guide_time}")
+        low.wait_for("low level ready")
+        out = tmp_path / f"chunks{guide_time}.jsonl"
+        listener = spawn(peer("listen", "--topic", "/hirobot/action_chunk", "--type", "hirobot_msgs/msg/ActionChunk",
+                              "--out", out), "listener")
+        listener.wait_for("READY")
+        assert spawn(peer("command", "--skill", "pick up the red plastic cup")).wait(30) == 0
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(rows(out)) < 12:
+            time.sleep(0.1)
+        got = rows(out)
+        assert len(got) >= 12, low.text()
+        pair_gaps = []
+        for a, b in zip(got, got[1:]):
+            shift = round((b["stamp"] - a["stamp"]) / 0.02)
+            if not 0 < shift < 8:
+                continue
+            prev = np.asarray(a["data"]).reshape(10, 7)[shift:]
+            pair_gaps.append(np.abs(np.asarray(b["data"]).reshape(10, 7)[:len(prev)] - prev).mean())
+        assert len(pair_gaps) >= 5, [r["stamp"] for r in got]
+        gaps[guide_time] = float(np.mean(pair_gaps))
+        low.kill()
+        listener.kill()
+    assert gaps[0.5] < 0.75 * gaps[0.0], gaps
+
+
 def test_node_refuses_a_missing_checkpoint(tmp_path):
     import subprocess
 

@@ -1,5 +1,6 @@
 """Low-level chunk latency on this CPU: p50/p95 with torch at 1 and 2 threads, per domain camera
-count, for the shipped architecture (random weights: latency does not depend on them), parameters and
+count (and p50 of a guided chunk, which runs half the Euler steps: what the node makes under an
+unchanged command), for the shipped architecture (random weights: latency does not depend on them), parameters and
 peak memory (max RSS of this process); and, in the same run, LeRobot's ACT (default config, random
 weights) on the same input shapes, in its own venv (bench/setup_lerobot_venv.sh), with the ratio.
 
@@ -46,7 +47,7 @@ def act_timings(cams: int, sdim: int, adim: int) -> dict:
 
 
 def main(runs: int = 50) -> None:
-    print(f"{'setup':<32} {'threads':>7} {'p50 ms':>7} {'p95 ms':>7} {'params':>8}   {'ACT p50':>8} {'ACT/ours':>8}")
+    print(f"{'setup':<32} {'threads':>7} {'p50 ms':>7} {'p95 ms':>7} {'guided':>7} {'params':>8}   {'ACT p50':>8} {'ACT/ours':>8}")
     for name, (cams, sdim, adim) in SETUPS.items():
         cfg = FlowVLAConfig(cameras=cams, state_dim=sdim, action_dim=adim)
         model = FlowVLA(cfg).eval()
@@ -54,16 +55,17 @@ def main(runs: int = 50) -> None:
         act = act_timings(len(cams), sdim, adim)
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            times = []
+            times, guided = [], []
             for i in range(runs + 5):
-                t0 = time.perf_counter()
-                batch = {"images": image_tensor(raw, cams, cfg.image_size), "text": torch.randn(1, 384),
-                         "state": torch.zeros(1, sdim)}
-                model.predict_action_chunk(batch)
-                if i >= 5:
-                    times.append((time.perf_counter() - t0) * 1000)
+                for guide, out in ((None, times), (torch.zeros(1, cfg.horizon, adim), guided)):
+                    t0 = time.perf_counter()
+                    batch = {"images": image_tensor(raw, cams, cfg.image_size), "text": torch.randn(1, 384),
+                             "state": torch.zeros(1, sdim)}
+                    model.predict_action_chunk(batch, guide=guide)
+                    if i >= 5:
+                        out.append((time.perf_counter() - t0) * 1000)
             ours = np.percentile(times, 50)
-            line = (f"{name:<32} {threads:>7} {ours:>7.1f} {np.percentile(times, 95):>7.1f} "
+            line = (f"{name:<32} {threads:>7} {ours:>7.1f} {np.percentile(times, 95):>7.1f} {np.percentile(guided, 50):>7.1f} "
                     f"{sum(p.numel() for p in model.parameters()) / 1e6:>7.2f}M")
             if threads in act:
                 line += f"   {act[threads]['p50_ms']:>8.1f} {act[threads]['p50_ms'] / ours:>8.2f}  (ACT {act[threads]['params'] / 1e6:.1f}M params)"

@@ -21,20 +21,26 @@ def rows(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
+def chunks_for_a_pick(spawn, low, out, count: int, timeout: float) -> list:
+    """Listen to the chunks, command a pick, and return the first ``count`` or more chunks published."""
+    spawn(peer("listen", "--topic", "/hirobot/action_chunk", "--type", "hirobot_msgs/msg/ActionChunk",
+               "--out", out), "listener").wait_for("READY")
+    assert spawn(peer("command", "--skill", "pick up the red plastic cup")).wait(30) == 0
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and len(rows(out)) < count:
+        time.sleep(0.1)
+    got = rows(out)
+    assert len(got) >= count, low.text()
+    return got
+
+
 def test_node_publishes_chunks_for_real_images_and_switches_command(spawn, tmp_path):
     ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
     spawn(BRIDGE, "bridge").wait_for("episode: table_bussing")
     low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}"], "low")
     low.wait_for("low level ready")
     out = tmp_path / "chunks.jsonl"
-    spawn(peer("listen", "--topic", "/hirobot/action_chunk", "--type", "hirobot_msgs/msg/ActionChunk",
-               "--out", out), "listener").wait_for("READY")
-    assert spawn(peer("command", "--skill", "pick up the red plastic cup")).wait(30) == 0
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and len(rows(out)) < 5:
-        time.sleep(0.1)
-    got = rows(out)
-    assert len(got) >= 5, low.text()
+    got = chunks_for_a_pick(spawn, low, out, 5, timeout=20)
     assert all(r["horizon"] == 10 and r["action_dim"] == 7 and r["size"] == 70 and r["finite"] for r in got)
     assert {r["command"] for r in got} == {"pick up the red plastic cup"}
     assert spawn(peer("command", "--skill", "go back to home position", "--seq", "2")).wait(30) == 0
@@ -54,16 +60,7 @@ def test_node_continues_the_chunk_under_way(spawn, tmp_path):
         low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}",
                      "-p", f"guide_time:={guide_time}"], f"low{guide_time}")
         low.wait_for("low level ready")
-        out = tmp_path / f"chunks{guide_time}.jsonl"
-        listener = spawn(peer("listen", "--topic", "/hirobot/action_chunk", "--type", "hirobot_msgs/msg/ActionChunk",
-                              "--out", out), "listener")
-        listener.wait_for("READY")
-        assert spawn(peer("command", "--skill", "pick up the red plastic cup")).wait(30) == 0
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and len(rows(out)) < 12:
-            time.sleep(0.1)
-        got = rows(out)
-        assert len(got) >= 12, low.text()
+        got = chunks_for_a_pick(spawn, low, tmp_path / f"chunks{guide_time}.jsonl", 12, timeout=30)
         pair_gaps = []
         for a, b in zip(got, got[1:]):
             shift = round((b["stamp"] - a["stamp"]) / 0.02)
@@ -73,8 +70,7 @@ def test_node_continues_the_chunk_under_way(spawn, tmp_path):
             pair_gaps.append(np.abs(np.asarray(b["data"]).reshape(10, 7)[:len(prev)] - prev).mean())
         assert len(pair_gaps) >= 5, [r["stamp"] for r in got]
         gaps[guide_time] = float(np.mean(pair_gaps))
-        low.kill()
-        listener.kill()
+        low.kill()  # the next node must be the only publisher
     assert gaps[0.5] < 0.75 * gaps[0.0], gaps
 
 

@@ -3,8 +3,9 @@
 Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/joint_states and
 /hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
 A new command triggers an inference at once; under the same command each chunk is guided by the
-rest of the previous one (parameter ``guide_time``, 0: off; LowLevelRunner). Missing cameras, odd image sizes or encodings and
-NaN states are logged and skipped; the node keeps running. Logs chunk latency p50/p95 every 10 s.
+rest of the previous one (parameter ``guide_time``, 0: off; LowLevelRunner). Missing cameras, odd
+image sizes or encodings and NaN states are logged and skipped; the node keeps running. Logs chunk
+latency p50/p95 every 10 s.
 """
 
 from __future__ import annotations

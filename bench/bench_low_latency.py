@@ -1,7 +1,7 @@
 """Low-level chunk latency on this CPU: p50/p95 with torch at 1 and 2 threads, per domain camera
 count (and p50 of a guided chunk, which runs half the Euler steps: what the node makes under an
-unchanged command), for the shipped architecture (random weights: latency does not depend on them), parameters and
-peak memory (max RSS of this process); and, in the same run, LeRobot's ACT (default config, random
+unchanged command), for the shipped architecture (random weights: latency does not depend on them),
+parameters and peak memory (max RSS of this process); and, in the same run, LeRobot's ACT (default config, random
 weights) on the same input shapes, in its own venv (bench/setup_lerobot_venv.sh), with the ratio.
 
   source scripts/env.bash && python bench/bench_low_latency.py

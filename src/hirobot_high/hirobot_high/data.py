@@ -17,7 +17,7 @@ import torch
 
 from hirobot_sim.episodes import Episode
 from hirobot_sim.expert import plan
-from hirobot_sim.scene import ARM_JOINTS, sample_layout
+from hirobot_sim.scene import gripper_dims, sample_layout
 from hirobot_sim.tasks import TASKS, make_task
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
@@ -162,7 +162,7 @@ def release_step(ep: Episode, seg: dict, arms: int) -> int | None:
     """The step at which a segment that starts holding something lets it go for good (a put), or None.
     The demos label a put until the arm has backed off; once released the put is done for the high
     level (its next command is due), though the low level still finishes the motion."""
-    grippers = ep.state[seg["start"]:seg["end"], [a * (ARM_JOINTS + 1) + ARM_JOINTS for a in range(arms)]]
+    grippers = ep.state[seg["start"]:seg["end"], gripper_dims(arms)]
     for g in grippers.T:
         if g[0] >= 0.5 and g[-1] < 0.5:
             return seg["start"] + int(np.flatnonzero(g >= 0.5)[-1]) + 1

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import ARM_JOINTS, fixed_camera, project_point, project_to_camera
+from hirobot_sim.scene import ARM_JOINTS, fixed_camera, gripper_dims, project_point, project_to_camera
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -133,7 +133,7 @@ class ChunkSamples(torch.utils.data.Dataset):
         if self.cfg.wrist_keypoint_cameras:
             # a pick's object is only where it lay until the gripper closes on it
             grasping = self.labels[e][k].startswith("pick") and \
-                any(state[a * (ARM_JOINTS + 1) + ARM_JOINTS] > 0.5 for a in range(len(state) // (ARM_JOINTS + 1)))
+                bool((state[gripper_dims(len(state) // (ARM_JOINTS + 1))] > 0.5).any())
             pixels = [project_point(pos[frame], rot[frame], fovy, xyz) if xyz is not None and not grasping else None
                       for pos, rot, fovy in self.wrist_poses[e]]
             ok = [p is not None and bool(np.all(np.abs(p) < 1.0)) for p in pixels]

@@ -23,7 +23,7 @@ import torch
 from hirobot_common.checkpoint import warm_start
 from hirobot_common.training import distributed_setup, train
 
-from hirobot_sim.scene import ARM_JOINTS, DOMAINS, FIXED_CAMERAS, sample_layout
+from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, sample_layout
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
@@ -85,7 +85,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     fixed = [c.name for c in FIXED_CAMERAS[args.domain] if c.name in cameras]
     defaults = {"cameras": cameras, "keypoint_camera": fixed[0] if fixed else "",
                 "state_dim": first.state.shape[1], "action_dim": first.action.shape[1],
-                "relative_action_dims": [a * (ARM_JOINTS + 1) + j for a in range(len(layout.arms)) for j in range(ARM_JOINTS)]}
+                "relative_action_dims": [d for a in range(len(layout.arms)) for d in arm_joint_dims(a)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
     del first
     words_share = words_share if words else 0.0

@@ -19,6 +19,17 @@ IMAGE_SIZE = 224
 ARM_JOINTS = 6
 
 
+def arm_joint_dims(arm: int) -> list[int]:
+    """Where arm ``arm``'s joints sit in a joint state or action (World.state's layout: per arm its
+    joints, then its gripper; the mobile base after the arms)."""
+    return list(range(arm * (ARM_JOINTS + 1), arm * (ARM_JOINTS + 1) + ARM_JOINTS))
+
+
+def gripper_dims(arms: int) -> list[int]:
+    """Where each of ``arms`` arms' gripper sits in a joint state or action (World.state's layout)."""
+    return [a * (ARM_JOINTS + 1) + ARM_JOINTS for a in range(arms)]
+
+
 @dataclass
 class ObjectSpec:
     id: str              # body name, e.g. "obj3"

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import mujoco
 
-from .scene import ARM_JOINTS, IMAGE_SIZE, Layout, sample_layout, scene_xml
+from .scene import ARM_JOINTS, IMAGE_SIZE, Layout, arm_joint_dims, sample_layout, scene_xml
 
 CONTROL_HZ = 50
 PHYSICS_SUBSTEPS = 10          # 0.002 s timestep
@@ -115,7 +115,7 @@ class World:
         pos, rot = np.empty((len(states), 3)), np.empty((len(states), 3, 3))
         for t, s in enumerate(np.asarray(states, float)):
             for k in range(len(self.arms)):
-                self.data.qpos[self.arm_qpos[k]] = s[k * (ARM_JOINTS + 1):k * (ARM_JOINTS + 1) + ARM_JOINTS]
+                self.data.qpos[self.arm_qpos[k]] = s[arm_joint_dims(k)]
             if self.layout.mobile:
                 self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[len(self.arms) * (ARM_JOINTS + 1):][:3]
             self._camera_kinematics()

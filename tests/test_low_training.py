@@ -221,6 +221,31 @@ def test_checkpoint_reloads_bit_exactly_and_broken_ones_fail_clearly(tmp_path):
         load_policy(tmp_path / "nan")
 
 
+def test_init_from_another_domain_keeps_this_domains_normalization_and_matches_cameras_by_kind(tmp_path):
+    from hirobot_low.train import init_from
+
+    def model(cameras, dim, offset):
+        m = FlowVLA(FlowVLAConfig(**TINY, cameras=cameras, state_dim=dim, action_dim=dim))
+        m.set_normalization(state_mean=np.full(dim, offset), state_std=np.ones(dim),
+                            action_mean=np.full(dim, offset), action_std=np.ones(dim))
+        with torch.no_grad():
+            m.image_encoder.camera_embedding.copy_(torch.arange(len(cameras)).view(-1, 1, 1) + offset)
+        return m
+
+    bussing = model(("front", "wrist"), 7, 10.0)
+    save_checkpoint(bussing, tmp_path / "bussing", meta={"domain": "table_bussing"})
+    sandwich = model(("base", "left_wrist", "right_wrist"), 14, 20.0)
+    kept = init_from(sandwich, sandwich.cfg, tmp_path / "bussing", "sandwich")
+    assert {"state_mean", "action_std", "action_mask"} <= set(kept)
+    assert torch.equal(sandwich.state_mean, torch.full((14,), 20.0)) and int(sandwich.action_mask.sum()) == 14
+    # fixed camera from the fixed one, both wrists from the wrist
+    assert sandwich.image_encoder.camera_embedding.flatten(1)[:, 0].tolist() == [10.0, 11.0, 11.0]
+    assert torch.equal(sandwich.state_proj.weight, bussing.state_proj.weight)
+    again = model(("front", "wrist"), 7, 30.0)
+    assert init_from(again, again.cfg, tmp_path / "bussing", "table_bussing") == []   # same domain: everything
+    assert torch.equal(again.state_mean, torch.full((7,), 10.0))
+
+
 def test_recovery_episodes_start_where_the_policy_left_the_robot(tmp_path):
     import numpy as np
 

@@ -38,6 +38,36 @@ def default_cameras(domain: str) -> tuple:
     return LOW_LEVEL_CAMERAS.get(domain, tuple(sample_layout(domain, 0).cameras))
 
 
+def init_from(model, cfg: FlowVLAConfig, path, domain: str) -> list[str]:
+    """``--init``. From this domain's policy (a DAgger round, a longer run): all its weights. From another
+    domain's (pretraining on another embodiment, as pi0 starts from its cross-robot mixture): all but
+    the normalization and action mask, which belong to its data, with each camera's embedding taken
+    from the camera of the same name, else of the same kind (fixed / on an arm). Returns the weights
+    that keep this model's own values."""
+    init = json.loads((pathlib.Path(path) / "config.json").read_text())
+    source_domain = init.get("meta", {}).get("domain", domain)
+    if source_domain == domain:
+        return warm_start(model, path)
+    source = list(init["config"]["cameras"])
+
+    def kind(d, camera):
+        return "fixed" if camera in {c.name for c in FIXED_CAMERAS[d]} else "arm"
+
+    def adapt(state):
+        for name in ("state_mean", "state_std", "action_mean", "action_std", "action_mask"):
+            state.pop(name, None)
+        old = state.pop("image_encoder.camera_embedding")
+        rows = []
+        for camera in cfg.cameras:
+            j = source.index(camera) if camera in source else next(
+                (i for i, c in enumerate(source) if kind(source_domain, c) == kind(domain, camera)), None)
+            rows.append(old[j] if j is not None else torch.zeros_like(old[0]))
+        state["image_encoder.camera_embedding"] = torch.stack(rows)
+        return state
+
+    return warm_start(model, path, adapt=adapt)
+
+
 def embed_labels(labels) -> dict:
     from .text_encoder import shared_encoder
 
@@ -84,6 +114,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     cameras = overrides.pop("cameras", default_cameras(args.domain))
     fixed = [c.name for c in FIXED_CAMERAS[args.domain] if c.name in cameras]
     defaults = {"cameras": cameras, "keypoint_camera": fixed[0] if fixed else "",
+                "wrist_keypoint_cameras": [c for c in cameras if c not in fixed],
                 "state_dim": first.state.shape[1], "action_dim": first.action.shape[1],
                 "relative_action_dims": [d for a in range(len(layout.arms)) for d in arm_joint_dims(a)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
@@ -94,7 +125,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():
-        new = warm_start(model, args.init)
+        new = init_from(model, cfg, args.init, args.domain)
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())

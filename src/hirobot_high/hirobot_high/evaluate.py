@@ -59,9 +59,11 @@ def _tally(rows: list) -> dict:
     for r in rows:
         per[r["scenario"]][0] += r["correct"]
         per[r["scenario"]][1] += 1
+    later = [r["correct"] for r in rows if r.get("follows")]  # a second interjection on top of a first
     return {"ia": sum(r["correct"] for r in rows) / max(len(rows), 1), "n": len(rows),
             "per_scenario": {k: round(v[0] / v[1], 3) for k, v in sorted(per.items())},
-            "per_scenario_n": {k: v[1] for k, v in sorted(per.items())}}
+            "per_scenario_n": {k: v[1] for k, v in sorted(per.items())},
+            "follow_up": round(sum(later) / len(later), 3) if later else None, "follow_up_n": len(later)}
 
 
 def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int = 7) -> dict:
@@ -72,7 +74,8 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
             d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame))
-            rows.append({"scenario": ex.scenario, "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
+            rows.append({"scenario": ex.scenario, "follows": ex.follows, "correct": d.command in ex.acceptable,
+                         "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
                          "episode": ep.name, "frame": ex.frame})
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
@@ -111,7 +114,8 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
                 turns.append(["robot", d.utterance])
             turns.append(["command", d.command])
         ok = acceptable_commands(layout, item["intent"], done)
-        rows.append({"scenario": item["scenario"], "correct": d.command in ok, "said": item["said"],
+        rows.append({"scenario": item["scenario"], "follows": item.get("follows", ""), "correct": d.command in ok,
+                     "said": item["said"],
                      "command": d.command, "expected": ok, "utterance": d.utterance})
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
 
@@ -162,7 +166,8 @@ def main(argv=None) -> int:
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():
-            print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}", file=sys.stderr)
+            print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}  "
+                  f"follow-ups {r['follow_up']} (n={r['follow_up_n']})", file=sys.stderr)
         model = getattr(policy, "model", None)
         if getattr(model, "scene_head", None) is not None:
             report[domain]["grounding"] = evaluate_grounding(lambda x: model.scene_logits(model.see(x)[1]),

@@ -126,17 +126,17 @@ def test_flat_synthetic_samples_swap_the_command_for_user_words_that_lead_to_the
     from hirobot_sim.scene import sample_layout
 
     generator = Generator(seed=0)  # the same words again, now with their conversations, to check each
-    layout, done, checked = sample_layout(ep.domain, ep.seed), [], 0
+    layout, done = sample_layout(ep.domain, ep.seed), []
     for start, _, words in segments:
         label = ep.labels[start]
-        for _ in range(4):
+        leads = collections.defaultdict(bool)  # words -> some conversation ending in them accepts the skill
+        for _ in range(4):  # (after another interjection the same words may ask for something else)
             for ex in generator.moment_examples(layout, done):
                 users = [t for who, t in ex.turns if who == "user"]
                 if users[-1] in words and ex.response != "clarification":
-                    assert label in acceptable_commands(layout, ex.intent, done), (users[-1], label)
-                    checked += 1
+                    leads[users[-1]] |= label in acceptable_commands(layout, ex.intent, done)
+        assert all(leads[w] for w in words), (label, [w for w in words if not leads[w]])
         done.append(label)
-    assert checked >= sum(len(w) for *_, w in segments)
 
     cfg = FlowVLAConfig(**TINY, segment_start_boost=0)
     texts = {}
@@ -182,7 +182,8 @@ def test_ddp_two_processes_train_and_resume(demos, tmp_path):
     assert "resuming from step 2" in again.stderr and "step 4/4" in again.stderr
     log = (out / "train_log.csv").read_text().splitlines()
     # the auxiliary losses are logged beside the total
-    assert log[0] == "step,loss,lr,seconds,keypoint_loss,target_loss" and len(log) == 5 and (out / "loss.png").is_file()
+    assert log[0] == "step,loss,lr,seconds,keypoint_loss,target_loss,wrist_keypoint_loss" and len(log) == 5 and \
+        (out / "loss.png").is_file()
 
 
 def test_flat_vla_with_synthetic_data_trains_on_user_words(demos, tmp_path):

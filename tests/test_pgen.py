@@ -69,31 +69,6 @@ def test_every_scenario_and_response_type_is_generated():
     assert {"confirmation", "clarification", "error_handling", "none"} == {r for _, r in seen}
 
 
-def test_a_second_interjection_is_read_on_top_of_the_first():
-    follow = collections.Counter()
-    gen = Generator(seed=4)
-    for domain in DOMAINS:
-        for layout, done, examples in walk(gen, domain):
-            for ex in examples:
-                if not ex.follows:
-                    continue
-                follow[(ex.follows, ex.scenario)] += 1
-                users = [t for t in ex.turns if t[0] == "user"]
-                assert len(users) >= 3 or ex.follows == "situated_correction" and len(users) >= 2, ex
-                # the first interjection's ops come first, then the new words' own
-                if ex.scenario in ("negative_task", "stop", "pause") and ex.follows in ("negative_task", "stop", "pause",
-                                                                                      "situated_correction"):
-                    assert len(ex.intent["ops"]) >= 2, ex
-    assert len(follow) > 15
-    # the demo's case: "that's not trash", answered, then a stop
-    assert follow[("situated_correction", "stop")] > 0
-    layout = sample_layout("table_bussing", 1004)
-    held = ["pick up the white take-out container", "put the take-out container in the trash bin", "pick up the white bowl"]
-    both = {"base": "only_trash", "ops": [["correct_held"], ["finish"]]}
-    assert acceptable_commands(layout, both, held) == ["put the bowl in the bussing box"]
-    assert acceptable_commands(layout, both, held + ["put the bowl in the bussing box"]) == ["go back to home position"]
-
-
 def test_held_out_families_never_reach_training():
     gen = Generator(seed=3, held_out=("casual",))
     train = [ex for d in DOMAINS for _, _, exs in walk(gen, d) for ex in exs]

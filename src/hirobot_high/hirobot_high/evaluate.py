@@ -59,7 +59,7 @@ def _tally(rows: list) -> dict:
     for r in rows:
         per[r["scenario"]][0] += r["correct"]
         per[r["scenario"]][1] += 1
-    later = [r["correct"] for r in rows if r.get("follows")]  # a second interjection on top of a first
+    later = [r["correct"] for r in rows if r.get("follows")]  # hand-written: a second interjection on top of a first
     return {"ia": sum(r["correct"] for r in rows) / max(len(rows), 1), "n": len(rows),
             "per_scenario": {k: round(v[0] / v[1], 3) for k, v in sorted(per.items())},
             "per_scenario_n": {k: v[1] for k, v in sorted(per.items())},
@@ -74,8 +74,7 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
             d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame))
-            rows.append({"scenario": ex.scenario, "follows": ex.follows, "correct": d.command in ex.acceptable,
-                         "said": ex.turns[-1][1],
+            rows.append({"scenario": ex.scenario, "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
                          "episode": ep.name, "frame": ex.frame})
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}

@@ -43,7 +43,6 @@ class Example:
     episode: str = ""        # the demo episode and frame whose images go with it
     frame: int = -1
     acceptable: list = field(default_factory=list)  # every command the oracle accepts here
-    follows: str = ""        # the scenario of an earlier interjection already answered in this conversation
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -219,10 +218,6 @@ def confirm_prompt(base: str) -> str:
     return f"Sure, I'll {CONFIRM_GOAL.get(base, 'do that')}."
 
 
-# How often an interjection gets a second one on top, once answered: the words compose ("don't touch
-# the bowl", then "that's all"), and each is read as what it says, not as the kind of the first (trained
-# on single interjections only, the VLM took "leave the rest" after "that's not trash" for "continue")
-FOLLOW_UP_SHARE = 0.5
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
 
 
@@ -324,31 +319,17 @@ class Generator:
         if correction is not None:
             made.append(correction)
         for m in made:
-            pair = self._interjection_pair(layout, done, history, m)
-            out += pair
-            if pair and rng.random() < FOLLOW_UP_SHARE:
-                first = pair[-1]
-                later = rng.choice([self._negative, self._addition, self._stop, self._pause, self._continue,
-                                    self._unclear, self._constraint])
-                answered = first.turns + [("command", first.command)]  # its command under way
-                out += self._interjection_pair(layout, done, answered, later(layout, done, first.intent, answered, evaluation),
-                                               follows=first.scenario)
-        return out
-
-    def _interjection_pair(self, layout, done, history, made, follows: str = "") -> list[Example]:
-        """The example of fresh words (answered now) and of the same words already answered."""
-        if made is None:
-            return []
-        before, words, intent, scenario, response, utterance, fam = made
-        turns = (history if before is None else before) + [("user", words)]
-        fresh = self._example(layout, turns, intent, done, scenario, response, fam, utterance)
-        if fresh is None:
-            return []
-        answered = self._example(layout, turns + ([("robot", utterance)] if utterance else []), intent, done,
-                                 scenario, "none", fam, "")
-        for ex in (fresh, answered):
-            ex.follows = follows
-        return [fresh, answered]
+            if m is None:
+                continue
+            before, words, new_intent, scenario, response, utterance, fam = m
+            turns = (history if before is None else before) + [("user", words)]
+            fresh = self._example(layout, turns, new_intent, done, scenario, response, fam, utterance)
+            if fresh is None:
+                continue
+            out.append(fresh)
+            answered = turns + ([("robot", utterance)] if utterance else [])
+            out.append(self._example(layout, answered, new_intent, done, scenario, "none", fam, ""))
+        return [e for e in out if e is not None]
 
     def plain_example(self, layout: Layout, task: str, done: list, evaluation: bool = False) -> Example | None:
         """What labelled demos alone give (the no-synthetic-data ablation): the task's own goal as the

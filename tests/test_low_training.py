@@ -126,17 +126,17 @@ def test_flat_synthetic_samples_swap_the_command_for_user_words_that_lead_to_the
     from hirobot_sim.scene import sample_layout
 
     generator = Generator(seed=0)  # the same words again, now with their conversations, to check each
-    layout, done = sample_layout(ep.domain, ep.seed), []
+    layout, done, checked = sample_layout(ep.domain, ep.seed), [], 0
     for start, _, words in segments:
         label = ep.labels[start]
-        leads = collections.defaultdict(bool)  # words -> some conversation ending in them accepts the skill
-        for _ in range(4):  # (after another interjection the same words may ask for something else)
+        for _ in range(4):
             for ex in generator.moment_examples(layout, done):
                 users = [t for who, t in ex.turns if who == "user"]
                 if users[-1] in words and ex.response != "clarification":
-                    leads[users[-1]] |= label in acceptable_commands(layout, ex.intent, done)
-        assert all(leads[w] for w in words), (label, [w for w in words if not leads[w]])
+                    assert label in acceptable_commands(layout, ex.intent, done), (users[-1], label)
+                    checked += 1
         done.append(label)
+    assert checked >= sum(len(w) for *_, w in segments)
 
     cfg = FlowVLAConfig(**TINY, segment_start_boost=0)
     texts = {}

@@ -23,7 +23,7 @@ import torch
 from hirobot_common.checkpoint import warm_start
 from hirobot_common.training import distributed_setup, train
 
-from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, sample_layout
+from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, fixed_camera, sample_layout
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
@@ -51,7 +51,7 @@ def init_from(model, cfg: FlowVLAConfig, path, domain: str) -> list[str]:
     source = list(init["config"]["cameras"])
 
     def kind(d, camera):
-        return "fixed" if camera in {c.name for c in FIXED_CAMERAS[d]} else "arm"
+        return "fixed" if fixed_camera(d, camera) else "arm"
 
     def adapt(state):
         for name in ("state_mean", "state_std", "action_mean", "action_std", "action_mask"):

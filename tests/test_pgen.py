@@ -69,6 +69,53 @@ def test_every_scenario_and_response_type_is_generated():
     assert {"confirmation", "clarification", "error_handling", "none"} == {r for _, r in seen}
 
 
+def test_answered_words_stay_in_the_history_while_the_task_goes_on():
+    """The same words some commands back: those commands are the last ones done, none of them goes
+    against the words, and the label is still the oracle's for everything done."""
+    seen = collections.Counter()
+    for domain in DOMAINS:
+        for layout, done, examples in walk(Generator(seed=5), domain):
+            for ex in examples:
+                if not ex.since:
+                    continue
+                seen[ex.scenario] += 1
+                assert ex.scenario in pgen.GOES_ON and ex.response == "none" and not ex.utterance, ex
+                assert 0 < ex.since <= len(done), ex
+                assert ex.turns[-ex.since:] == [["command", c] for c in done[-ex.since:]], ex
+                last_user = max(i for i, t in enumerate(ex.turns) if t[0] == "user")
+                assert all(t[0] == "command" for t in ex.turns[last_user + 1:] if t[0] != "robot"), ex
+                # the commands done since fit the words: an object left out was never picked
+                for op in ex.intent["ops"]:
+                    if op[0] == "without" and layout.domain == "table_bussing":
+                        assert not any(op[1] in c for c in done), ex
+    assert set(seen) >= {"negative_task", "addition", "continue", "unclear"}, seen
+
+
+def test_a_second_interjection_is_read_on_top_of_the_first():
+    follow = collections.Counter()
+    gen = Generator(seed=4)
+    for domain in DOMAINS:
+        for layout, done, examples in walk(gen, domain):
+            for ex in examples:
+                if not ex.follows:
+                    continue
+                follow[(ex.follows, ex.scenario)] += 1
+                users = [t for t in ex.turns if t[0] == "user"]
+                assert len(users) >= 3 or ex.follows == "situated_correction" and len(users) >= 2, ex
+                # the first interjection's ops come first, then the new words' own
+                if ex.scenario in ("negative_task", "stop", "pause") and ex.follows in ("negative_task", "stop", "pause",
+                                                                                      "situated_correction"):
+                    assert len(ex.intent["ops"]) >= 2, ex
+    assert len(follow) > 15
+    # the demo's case: "that's not trash", answered, then a stop
+    assert follow[("situated_correction", "stop")] > 0
+    layout = sample_layout("table_bussing", 1004)
+    held = ["pick up the white take-out container", "put the take-out container in the trash bin", "pick up the white bowl"]
+    both = {"base": "only_trash", "ops": [["correct_held"], ["finish"]]}
+    assert acceptable_commands(layout, both, held) == ["put the bowl in the bussing box"]
+    assert acceptable_commands(layout, both, held + ["put the bowl in the bussing box"]) == ["go back to home position"]
+
+
 def test_held_out_families_never_reach_training():
     gen = Generator(seed=3, held_out=("casual",))
     train = [ex for d in DOMAINS for _, _, exs in walk(gen, d) for ex in exs]

@@ -43,6 +43,8 @@ class Example:
     episode: str = ""        # the demo episode and frame whose images go with it
     frame: int = -1
     acceptable: list = field(default_factory=list)  # every command the oracle accepts here
+    follows: str = ""        # the scenario of an earlier interjection, answered, under these words
+    since: int = 0           # commands done since the latest interjection was answered
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -218,6 +220,14 @@ def confirm_prompt(base: str) -> str:
     return f"Sure, I'll {CONFIRM_GOAL.get(base, 'do that')}."
 
 
+# Once answered, most interjections leave a task that goes on: the same words some commands back, with
+# those commands done since, are what the node's history holds a while later (with every interjection
+# last in the history, the VLM read the command after an answered one as still under way and repeated it)
+GOES_ON = ("negative_task", "addition", "continue", "unclear", "specific_constraint")
+# How often an answered interjection gets a second one on top: the words compose ("don't touch the bowl",
+# then "that's all") and each is read as what it says (trained on single interjections, the VLM took
+# "leave the rest" after "that's not trash" for "continue")
+FOLLOW_UP_SHARE = 0.3
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
 
 
@@ -319,17 +329,39 @@ class Generator:
         if correction is not None:
             made.append(correction)
         for m in made:
-            if m is None:
-                continue
-            before, words, new_intent, scenario, response, utterance, fam = m
-            turns = (history if before is None else before) + [("user", words)]
-            fresh = self._example(layout, turns, new_intent, done, scenario, response, fam, utterance)
-            if fresh is None:
-                continue
-            out.append(fresh)
-            answered = turns + ([("robot", utterance)] if utterance else [])
-            out.append(self._example(layout, answered, new_intent, done, scenario, "none", fam, ""))
+            pair = self._interjection(layout, done, history, m)
+            out += pair
+            if pair and rng.random() < FOLLOW_UP_SHARE:
+                first = rng.choice(pair[1:])  # answered just now, or some commands back
+                later = rng.choice([self._negative, self._addition, self._stop, self._pause, self._continue,
+                                    self._unclear, self._constraint])
+                out += self._interjection(layout, done, first.turns, later(layout, done, first.intent, first.turns, evaluation),
+                                          follows=first.scenario)
         return [e for e in out if e is not None]
+
+    def _interjection(self, layout, done, history, made, follows: str = "") -> list[Example]:
+        """Fresh words (answered now), the same words answered and, where the task goes on after them,
+        the words answered some commands back with those commands done since. ``history`` ends with
+        the commands in ``done``."""
+        if made is None:
+            return []
+        before, words, intent, scenario, response, utterance, fam = made
+        turns = (history if before is None else before) + [("user", words)]
+        fresh = self._example(layout, turns, intent, done, scenario, response, fam, utterance)
+        if fresh is None:
+            return []
+        reply = [("robot", utterance)] if utterance else []
+        out = [fresh, self._example(layout, turns + reply, intent, done, scenario, "none", fam, "")]
+        if done and scenario in GOES_ON and not follows:
+            k = self.rng.randrange(len(done))
+            at = len(history) - len(done) + k
+            aside = [] if before is None else before[len(history):]  # the pause a "continue" answers
+            earlier = history[:at] + aside + [("user", words)] + reply + [("command", c) for c in done[k:]]
+            out.append(self._example(layout, earlier, intent, done, scenario, "none", fam, ""))
+            out[-1].since = len(done) - k
+        for ex in out:
+            ex.follows = follows
+        return out
 
     def plain_example(self, layout: Layout, task: str, done: list, evaluation: bool = False) -> Example | None:
         """What labelled demos alone give (the no-synthetic-data ablation): the task's own goal as the

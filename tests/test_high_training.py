@@ -119,3 +119,16 @@ def test_trains_with_the_joint_state_and_warm_starts_on_a_grown_vocabulary(demos
     grown = config(second)["config"]["vocab"]
     assert grown[:len(saved["config"]["vocab"])] == saved["config"]["vocab"] and len(grown) > len(saved["config"]["vocab"])
     assert (first / "train_log.csv").read_text().count("\n") >= 3
+
+
+def test_synthetic_ia_reports_follow_ups_and_words_answered_earlier_apart(demos):
+    from hirobot_high.evaluate import evaluate_synthetic, make_policy
+
+    report = evaluate_synthetic(make_policy("zero_shot", None, "table_bussing"), demos, "table_bussing", episodes=1)
+    assert report["follow_up_n"] > 0 and report["answered_earlier_n"] > 0
+    assert report["follow_up_n"] + report["answered_earlier_n"] < report["n"]
+    for key in ("ia", "follow_up", "answered_earlier"):
+        assert 0.0 <= report[key] <= 1.0
+    per = report["per_scenario"]
+    right = sum(per[s] * report["per_scenario_n"][s] for s in per)
+    assert abs(right - report["ia"] * report["n"]) < 0.01 * report["n"]

@@ -3,6 +3,8 @@ state, as the task oracle judges it (intent.acceptable_commands)?
 
 Two test sets, both on held-out demo episodes (seeds 1000+, layouts never trained on):
   synthetic    p_gen conversations in the held-out phrasing family ("casual"), at held-out demo frames
+               (reported apart too: a second interjection on an answered one; words answered some
+               commands back)
   handwritten  tests/data/handwritten_interactions.jsonl: 105 prompts and interjections written by
                hand, unlike the generator's templates; the conversation is played turn by turn with
                the policy's own answers, as the node would: the prompt answered at the episode's
@@ -59,11 +61,16 @@ def _tally(rows: list) -> dict:
     for r in rows:
         per[r["scenario"]][0] += r["correct"]
         per[r["scenario"]][1] += 1
-    later = [r["correct"] for r in rows if r.get("follows")]  # hand-written: a second interjection on top of a first
+    def share(subset):
+        return (round(sum(subset) / len(subset), 3) if subset else None), len(subset)
+
+    # a second interjection on top of an answered first; words answered some commands back
+    follow_up, follow_up_n = share([r["correct"] for r in rows if r.get("follows")])
+    since, since_n = share([r["correct"] for r in rows if r.get("since")])
     return {"ia": sum(r["correct"] for r in rows) / max(len(rows), 1), "n": len(rows),
             "per_scenario": {k: round(v[0] / v[1], 3) for k, v in sorted(per.items())},
             "per_scenario_n": {k: v[1] for k, v in sorted(per.items())},
-            "follow_up": round(sum(later) / len(later), 3) if later else None, "follow_up_n": len(later)}
+            "follow_up": follow_up, "follow_up_n": follow_up_n, "answered_earlier": since, "answered_earlier_n": since_n}
 
 
 def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int = 7) -> dict:
@@ -74,7 +81,8 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
             d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame))
-            rows.append({"scenario": ex.scenario, "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
+            rows.append({"scenario": ex.scenario, "follows": ex.follows, "since": ex.since,
+                         "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
                          "episode": ep.name, "frame": ex.frame})
     return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
@@ -166,7 +174,8 @@ def main(argv=None) -> int:
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():
             print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}  "
-                  f"follow-ups {r['follow_up']} (n={r['follow_up_n']})", file=sys.stderr)
+                  f"follow-ups {r['follow_up']} (n={r['follow_up_n']})  "
+                  f"answered earlier {r['answered_earlier']} (n={r['answered_earlier_n']})", file=sys.stderr)
         model = getattr(policy, "model", None)
         if getattr(model, "scene_head", None) is not None:
             report[domain]["grounding"] = evaluate_grounding(lambda x: model.scene_logits(model.see(x)[1]),

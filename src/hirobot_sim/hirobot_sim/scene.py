@@ -25,6 +25,11 @@ def arm_joint_dims(arm: int) -> list[int]:
     return list(range(arm * (ARM_JOINTS + 1), arm * (ARM_JOINTS + 1) + ARM_JOINTS))
 
 
+def base_dims(arms: int) -> list[int]:
+    """Where the mobile base's x, y, yaw sit in a joint state with ``arms`` arms (World.state's layout)."""
+    return list(range(arms * (ARM_JOINTS + 1), arms * (ARM_JOINTS + 1) + 3))
+
+
 def gripper_dims(arms: int) -> list[int]:
     """Where each of ``arms`` arms' gripper sits in a joint state or action (World.state's layout)."""
     return [a * (ARM_JOINTS + 1) + ARM_JOINTS for a in range(arms)]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import mujoco
 
-from .scene import ARM_JOINTS, IMAGE_SIZE, Layout, arm_joint_dims, sample_layout, scene_xml
+from .scene import ARM_JOINTS, IMAGE_SIZE, Layout, arm_joint_dims, base_dims, sample_layout, scene_xml
 
 CONTROL_HZ = 50
 PHYSICS_SUBSTEPS = 10          # 0.002 s timestep
@@ -117,7 +117,7 @@ class World:
             for k in range(len(self.arms)):
                 self.data.qpos[self.arm_qpos[k]] = s[arm_joint_dims(k)]
             if self.layout.mobile:
-                self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[len(self.arms) * (ARM_JOINTS + 1):][:3]
+                self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[base_dims(len(self.arms))]
             self._camera_kinematics()
             pos[t], rot[t] = self.data.cam_xpos[cam], self.data.cam_xmat[cam].reshape(3, 3)
         self.data.qpos[:] = qpos

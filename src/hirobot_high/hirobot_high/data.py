@@ -227,16 +227,17 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
 def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[tuple[int, int, list[str]]]:
     """The paper's "flat VLA with synthetic data": [(start step, end step, user words)] per planned
     skill segment of a demo, the latest user words of p_gen conversations at that moment for which
-    the segment's skill is an acceptable next command (not the unclear ones the robot asks about). A
-    flat policy gets those words instead of the command (closed_loop's ``flat`` methods give it the
-    user's latest words)."""
+    the segment's skill is an acceptable next command (not the unclear ones the robot asks about, nor
+    those on top of an earlier interjection: what they ask for depends on the words before them, which
+    a flat policy never sees). A flat policy gets those words instead of the command (closed_loop's
+    ``flat`` methods give it the user's latest words)."""
     out = []
     for layout, seg, done in planned_segments(ep):
         words = set()
         for _ in range(per_segment):
             for ex in generator.moment_examples(layout, done):
                 users = [text for who, text in ex.turns if who == "user"]
-                if users and seg["label"] in ex.acceptable and ex.response != "clarification":
+                if users and seg["label"] in ex.acceptable and ex.response != "clarification" and not ex.follows:
                     words.add(users[-1])
         out.append((seg["start"], seg["end"], sorted(words)))
     return out

@@ -143,3 +143,17 @@ def test_handwritten_set_is_valid_and_unlike_the_templates():
             assert words.lower() not in templates, words
     assert {r["scenario"] for r in rows} >= {"task_prompt", "negative_task", "specific_constraint", "implicit_request",
                                             "situated_correction", "addition", "stop", "pause", "continue", "unclear"}
+
+
+def test_oversampling_repeats_one_scenario_and_refuses_a_bad_spec():
+    from hirobot_high.data import oversample
+
+    examples = [ex for _, _, exs in walk(Generator(seed=6), "table_bussing", seeds=range(2)) for ex in exs]
+    count = collections.Counter(ex.scenario for ex in examples)
+    more = collections.Counter(ex.scenario for ex in oversample(examples, "negative_task=3"))
+    assert count["negative_task"] and more["negative_task"] == 3 * count["negative_task"]
+    assert all(more[s] == n for s, n in count.items() if s != "negative_task")
+    assert oversample(examples, "") == examples
+    for bad in ("negative=2", "negative_task", "negative_task=0", "negative_task=x"):
+        with pytest.raises(ValueError, match="SCENARIO=K"):
+            oversample(examples, bad)

@@ -224,6 +224,20 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
     return out
 
 
+def oversample(examples: list, spec: str) -> list:
+    """``spec`` "SCENARIO=K,...": each example of those scenario types K times over (a weak scenario's
+    weight in the next-token loss); "" leaves ``examples`` as they are."""
+    from .pgen import SCENARIOS
+
+    out = list(examples)
+    for item in filter(None, spec.split(",")):
+        scenario, _, times = item.partition("=")
+        if scenario not in SCENARIOS or not times.isdigit() or int(times) < 1:
+            raise ValueError(f"--oversample {item!r}: expected SCENARIO=K with K >= 1 and SCENARIO one of {sorted(SCENARIOS)}")
+        out += [ex for ex in examples if ex.scenario == scenario] * (int(times) - 1)
+    return out
+
+
 def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[tuple[int, int, list[str]]]:
     """The paper's "flat VLA with synthetic data": [(start step, end step, user words)] per planned
     skill segment of a demo, the latest user words of p_gen conversations at that moment for which

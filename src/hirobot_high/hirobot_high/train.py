@@ -23,7 +23,7 @@ from hirobot_common.training import distributed_setup, train
 from hirobot_sim.scene import DOMAINS
 
 from .configuration_hi_vlm import HiVLMConfig
-from .data import (Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder,
+from .data import (Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, oversample,
                    precompute_text_features, scene_labels)
 from .modeling_hi_vlm import HiVLM
 from .pgen import CLARIFY, Generator
@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     ap.add_argument("--put-gate-domains", default="",
                     help="domains where a put is allowed only once the head no longer sees the picked object "
                          "lying there (policy.affordable_skills; comma-separated; default: none)")
+    ap.add_argument("--oversample", default="",
+                    help="SCENARIO=K,...: each conversation of these scenario types K times (a weak scenario's weight)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -77,6 +79,7 @@ def main(argv=None) -> int:
     if not examples:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2
+    examples = oversample(examples, args.oversample)
     skills = {d: domain_skills(d) for d in domains}
     affordance_domains = args.affordance_domains.split(",") if args.affordance_domains else domains
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]

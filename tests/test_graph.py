@@ -175,7 +175,10 @@ def test_play_reproduces_original_timing(spawn, tmp_path):
     times = timed_bag(bag)
     got, _ = play_and_listen(spawn, tmp_path, bag)
     assert [g["sha"] for g in got] == [digest(make_message("chatter", i)) for i in range(len(GAPS_MS))]
-    errors_ms = [abs((g["t"] - got[0]["t"]) - (t - times[0])) / 1e6 for g, t in zip(got, times)]
+    # against the typical delivery latency, not the first message's: the first sample on a new
+    # connection alone can take a few ms more, which shifted every other error by that much
+    latency = statistics.median(g["t"] - t for g, t in zip(got, times))
+    errors_ms = [abs(g["t"] - t - latency) / 1e6 for g, t in zip(got, times)]
     print(f"playback timing error: median {statistics.median(errors_ms):.2f} ms, max {max(errors_ms):.2f} ms")
     assert statistics.median(errors_ms) < 3.0 and max(errors_ms) < 10.0, errors_ms
 

@@ -32,6 +32,29 @@ def test_state_read_from_the_simulator_follows_the_expert():
     assert "pick up the white bowl" in acceptable_commands(world.layout, {"base": "bus_all"}, done)
 
 
+def test_grocery_drives_count_once_the_base_stands_at_the_stop():
+    """Not halfway there: under x > 0.5 the oracle asked for the first pick ~0.2 m short of the shelf,
+    and "go to the table" never counted, so it asked for that drive forever after."""
+    from hirobot_sim.tasks import tasks_for
+
+    world = World("grocery", 1000, render=False)
+    task = tasks_for(world.layout)[0]
+    spec = make_task(world.layout, task)
+    assert done_from_world(world) == []
+    seen = []
+    run_task(world, spec, rng=np.random.default_rng(0), primitive_prob=0.0,
+             on_step=lambda a, label: seen.append((label, world.base_pose()[0], done_from_world(world))))
+    driving = [(x, done) for label, x, done in seen if label == "go to the shelf"]
+    assert any(x > 0.5 and "go to the shelf" not in done for x, done in driving)  # on the way
+    first_pick = next(done for label, _, done in seen if label.startswith("pick up") and label != "pick up the basket")
+    assert first_pick[0] == "go to the shelf" and "go to the table" not in first_pick
+    basket = [done for label, _, done in seen if label == "pick up the basket"]
+    assert basket and all("go to the table" in done and "go to the shelf" in done for done in basket[-5:])
+    done = done_from_world(world)
+    assert acceptable_commands(world.layout, {"base": task}, done) == [HOME], done
+    assert score_world(spec, world).progress == 1.0
+
+
 def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path):
     out = tmp_path / "results.jsonl"
     result = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",

@@ -33,7 +33,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import pick_label, place_label
+from hirobot_sim.expert import SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
@@ -97,8 +97,14 @@ def done_from_world(world: World) -> list[str]:
             done += [pick_label(layout, o.id), place_label(layout, o.id, dest, first_bread)]
             first_bread = first_bread and o.kind != "bread"
     if layout.domain == "grocery":
-        x = world.base_pose()[0]
-        done = (["go to the shelf"] if x > 0.5 else []) + done
+        # a drive is done where the low level's evaluation says so (base_at its stop), not halfway there
+        # (x > 0.5 had the oracle ask for the first pick ~0.2 m short of the shelf); the shelf stays
+        # visited once something is in the basket or held
+        at_table = base_at(world, TABLE_STOP)
+        shopped = bool(done or held) or at_table or base_at(world, SHELF_STOP)
+        done = (["go to the shelf"] if shopped else []) + (["go to the table"] if at_table else []) + done
+        if "basket" not in held and world.in_container("basket", "table"):  # the shopping is on the checkout table
+            done += ["pick up the basket", "put the basket on the table"]
     for h in held:
         done.append("pick up the basket" if h == "basket" else pick_label(layout, h))
     return done

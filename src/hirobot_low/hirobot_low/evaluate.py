@@ -21,7 +21,7 @@ import sys
 import numpy as np
 import torch
 
-from hirobot_sim.expert import plan
+from hirobot_sim.expert import base_at, plan
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -40,9 +40,7 @@ def skill_done(world: World, step: tuple) -> bool:
         obj, dest = step[2], step[3]
         return obj not in world.held and (world.in_container(obj, dest) if obj != "basket" else world.in_container("basket", dest))
     if kind == "drive":
-        x, y, yaw = step[2]
-        bx, by, byaw = world.base_pose()
-        return np.hypot(bx - x, by - y) < 0.05 and abs(np.angle(np.exp(1j * (byaw - yaw)))) < 0.1
+        return base_at(world, step[2])
     return False  # home: runs its time
 
 

@@ -280,6 +280,13 @@ SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 
 
+def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:
+    """Whether the mobile base stands at a stop pose (x, y, yaw): where a drive there is done."""
+    bx, by, byaw = world.base_pose()
+    return bool(np.hypot(bx - stop[0], by - stop[1]) < tolerance_m
+                and abs(np.angle(np.exp(1j * (byaw - stop[2])))) < tolerance_rad)
+
+
 def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
     """The oracle's skill sequence for a task: [(label, kind, args...)], kinds pick/place/drive/home.
     Needs only the layout, so language generation can plan without a simulation."""

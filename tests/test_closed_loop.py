@@ -10,7 +10,7 @@ import numpy as np
 from conftest import run_hirobot
 from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize
 from hirobot_high.intent import HOME, acceptable_commands
-from hirobot_sim.expert import run_task
+from hirobot_sim.expert import SHELF_STOP, run_task
 from hirobot_sim.tasks import make_task, score_world
 from hirobot_sim.world import World
 
@@ -41,9 +41,9 @@ def test_grocery_drives_count_once_the_base_stands_at_the_stop():
     task = tasks_for(world.layout)[0]
     spec = make_task(world.layout, task)
     assert done_from_world(world) == []
-    seen = []
+    seen, reached = [], set()
     run_task(world, spec, rng=np.random.default_rng(0), primitive_prob=0.0,
-             on_step=lambda a, label: seen.append((label, world.base_pose()[0], done_from_world(world))))
+             on_step=lambda a, label: seen.append((label, world.base_pose()[0], done_from_world(world, reached))))
     driving = [(x, done) for label, x, done in seen if label == "go to the shelf"]
     assert any(x > 0.5 and "go to the shelf" not in done for x, done in driving)  # on the way
     first_pick = next(done for label, _, done in seen if label.startswith("pick up") and label != "pick up the basket")
@@ -53,6 +53,14 @@ def test_grocery_drives_count_once_the_base_stands_at_the_stop():
     done = done_from_world(world)
     assert acceptable_commands(world.layout, {"base": task}, done) == [HOME], done
     assert score_world(spec, world).progress == 1.0
+    assert reached == {"shelf", "table"}
+    # once there, a base moved off the stop has still been to the shelf
+    fresh = World("grocery", 1000, render=False)
+    fresh.data.qpos[fresh.base_qpos:fresh.base_qpos + 3] = SHELF_STOP
+    been = set()
+    assert done_from_world(fresh, been) == ["go to the shelf"] and been == {"shelf"}
+    fresh.data.qpos[fresh.base_qpos] -= 0.2
+    assert done_from_world(fresh, been) == ["go to the shelf"] and done_from_world(fresh) == []
 
 
 def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path):

@@ -85,8 +85,10 @@ def scenarios(domain: str, layout) -> list[dict]:
              "events": [(10.0, f"not the {thing}", ["without", thing])]}]
 
 
-def done_from_world(world: World) -> list[str]:
-    """The commands the state shows as carried out: objects put away (pick + place), the held one last."""
+def done_from_world(world: World, reached: set | None = None) -> list[str]:
+    """The commands the state shows as carried out: objects put away (pick + place), the held one last.
+    ``reached``: the grocery stops ("shelf", "table") the base has stood at so far in this episode,
+    kept up to date here (a base that drifts a few cm while picking has still been to the shelf)."""
     layout = world.layout
     done, held = [], [h for h in world.held if h]
     first_bread = True
@@ -100,9 +102,12 @@ def done_from_world(world: World) -> list[str]:
         # a drive is done where the low level's evaluation says so (base_at its stop), not halfway there
         # (x > 0.5 had the oracle ask for the first pick ~0.2 m short of the shelf); the shelf stays
         # visited once something is in the basket or held
-        at_table = base_at(world, TABLE_STOP)
-        shopped = bool(done or held) or at_table or base_at(world, SHELF_STOP)
-        done = (["go to the shelf"] if shopped else []) + (["go to the table"] if at_table else []) + done
+        at = {"shelf": base_at(world, SHELF_STOP), "table": base_at(world, TABLE_STOP)}
+        if reached is not None:
+            reached.update(stop for stop, here in at.items() if here)
+            at = {stop: stop in reached for stop in at}
+        shopped = bool(done or held) or at["shelf"] or at["table"]
+        done = (["go to the shelf"] if shopped else []) + (["go to the table"] if at["table"] else []) + done
         if "basket" not in held and world.in_container("basket", "table"):  # the shopping is on the checkout table
             done += ["pick up the basket", "put the basket on the table"]
     for h in held:
@@ -114,13 +119,13 @@ def done_from_world(world: World) -> list[str]:
 class OracleHigh:
     """The paper's expert human: always the oracle's command for the words so far."""
 
-    def __init__(self, world):
-        self.world = world
+    def __init__(self, world, reached: set | None = None):
+        self.world, self.reached = world, reached
 
     def decide(self, image, turns, intent=None):
         from .policy import Decision
         try:
-            cmd = acceptable_commands(self.world.layout, intent, done_from_world(self.world))[0]
+            cmd = acceptable_commands(self.world.layout, intent, done_from_world(self.world, self.reached))[0]
         except IntentError:
             cmd = HOME
         return Decision(cmd, "", 0.0, 0.0, 0.0, 0, 0)
@@ -153,7 +158,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
     intent = {"base": scenario["base"], "ops": list(scenario.get("ops", []))}
     low = _low(domain, method)
-    high = OracleHigh(world) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
+    reached = set()  # the grocery stops the base has stood at (done_from_world)
+    high = OracleHigh(world, reached) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
     command, last_high, trigger = None, -1e9, True
@@ -174,7 +180,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             image = world.render(OVERVIEW_CAMERA[domain])
             d = high.decide(image, turns, intent) if method == "oracle" else high.decide(image, turns, state=world.state())
             lat.append(d.command_s)
-            done = done_from_world(world)
+            done = done_from_world(world, reached)
             try:
                 ok = acceptable_commands(layout, intent, done)
             except IntentError:

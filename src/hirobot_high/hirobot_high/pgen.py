@@ -333,8 +333,7 @@ class Generator:
             out += pair
             if pair and rng.random() < FOLLOW_UP_SHARE:
                 first = rng.choice(pair[1:])  # answered just now, or some commands back
-                later = rng.choice([self._negative, self._addition, self._stop, self._pause, self._continue,
-                                    self._unclear, self._constraint])
+                later = rng.choice(makers)
                 out += self._interjection(layout, done, first.turns, later(layout, done, first.intent, first.turns, evaluation),
                                           follows=first.scenario)
         return [e for e in out if e is not None]

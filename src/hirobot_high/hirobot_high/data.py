@@ -22,7 +22,7 @@ from hirobot_sim.tasks import TASKS, make_task
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
 from .modeling_hi_vlm import CLS, PAD, ROLES, SEP
-from .pgen import Example, Generator
+from .pgen import SCENARIOS, Example, Generator
 
 MARGIN_STEPS = 10  # frames this close (0.2 s) to a skill boundary are ambiguous: not used
 
@@ -227,8 +227,6 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
 def oversample(examples: list, spec: str) -> list:
     """``spec`` "SCENARIO=K,...": each example of those scenario types K times over (a weak scenario's
     weight in the next-token loss); "" leaves ``examples`` as they are."""
-    from .pgen import SCENARIOS
-
     out = list(examples)
     for item in filter(None, spec.split(",")):
         scenario, _, times = item.partition("=")

@@ -5,7 +5,7 @@ Two test sets, both on held-out demo episodes (seeds 1000+, layouts never traine
   synthetic    p_gen conversations in the held-out phrasing family ("casual"), at held-out demo frames
                (reported apart too: a second interjection on an answered one; words answered some
                commands back)
-  handwritten  tests/data/handwritten_interactions.jsonl: 105 prompts and interjections written by
+  handwritten  tests/data/handwritten_interactions.jsonl: 129 prompts and interjections written by
                hand, unlike the generator's templates; the conversation is played turn by turn with
                the policy's own answers, as the node would: the prompt answered at the episode's
                start, the commands done since in the history, then each later interjection.

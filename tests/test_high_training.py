@@ -67,33 +67,71 @@ def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
     assert min(after_pick.values()) >= 3, after_pick
 
 
-def test_a_put_is_done_once_the_gripper_lets_go(demos):
-    """The demos label a put until the arm has backed off; for the high level it is done at the
-    release, so those frames ask for the next command, never for the put again."""
+def test_a_skill_is_done_from_the_step_the_scorer_counts_it_in_every_domain():
+    """The demos label a skill until its motion ends (the lift, the back-off, the last centimetres of
+    a drive); the closed loop's state reader counts it done at the grasp, the release, the arrival.
+    The high level's labels follow the scorer: done_step lands within a step of it for each pick, put
+    and drive of the expert's task in all three domains."""
+    import types
+
+    import numpy as np
+
+    from hirobot_high.closed_loop import done_from_world
+    from hirobot_high.data import done_step, planned_segments
+    from hirobot_sim.expert import run_task
+    from hirobot_sim.tasks import make_task, tasks_for
+    from hirobot_sim.world import World
+
+    kinds = set()
+    for domain in ("table_bussing", "sandwich", "grocery"):
+        world = World(domain, 1000, render=False)
+        spec = make_task(world.layout, tasks_for(world.layout)[0])
+        rows, reached = [], set()
+        run_task(world, spec, rng=np.random.default_rng(0), primitive_prob=0.0,
+                 on_step=lambda a, label: rows.append((label, world.state(), done_from_world(world, reached))))
+        segments = []
+        for k, (label, _, _) in enumerate(rows):
+            if segments and segments[-1]["label"] == label:
+                segments[-1]["end"] = k + 1
+            else:
+                segments.append({"label": label, "start": k, "end": k + 1})
+        ep = types.SimpleNamespace(domain=domain, seed=1000, task=spec, segments=segments,
+                                   state=np.stack([state for _, state, _ in rows]))
+        for _, seg, done, step in planned_segments(ep):
+            counted = next((k for k in range(seg["start"], len(rows))
+                            if rows[k][2].count(seg["label"]) > done.count(seg["label"])), None)
+            if step[1] == "home":
+                assert done_step(ep, seg, step) is None and counted is None
+                continue
+            assert seg["start"] < counted < seg["end"] - 10, (domain, seg, counted)  # before the motion ends
+            assert abs(done_step(ep, seg, step) - counted) <= 2, (domain, seg, done_step(ep, seg, step), counted)
+            kinds.add(step[1])
+    assert kinds == {"pick", "place", "drive"}
+
+
+def test_frames_after_a_skill_is_done_ask_for_the_next_command(demos):
     import random
 
-    from hirobot_high.data import moments, release_step
+    from hirobot_high.data import done_step, moments, planned_segments
     from hirobot_sim.episodes import DemoDataset
 
     ep = DemoDataset(demos).episode(0)
-    puts = [s for s in ep.segments if s["label"].startswith("put ")]
-    picks = [s for s in ep.segments if s["label"].startswith("pick up")]
-    assert puts and picks and all(release_step(ep, s, 1) is None for s in picks)
-    for seg in puts:
-        released = release_step(ep, seg, 1)
-        assert seg["start"] < released < seg["end"]
-        assert ep.state[released - 1, 6] >= 0.5 and (ep.state[released:seg["end"], 6] < 0.5).all()
-    seen = {"holding": 0, "released": 0}
+    finished = {seg["label"]: done_step(ep, seg, step) for _, seg, _, step in planned_segments(ep)}
+    seen = {"under way": 0, "done": 0}
     for frame, done, ongoing in moments(ep, random.Random(0), per_segment=50):
         step = int(ep.image_steps[frame])
         seg = next(s for s in ep.segments if s["start"] <= step <= s["end"])
-        if seg in puts and step > release_step(ep, seg, 1):
+        if finished.get(seg["label"]) is None:
+            continue
+        if step > finished[seg["label"]]:
             assert ongoing is None and done[-1] == seg["label"]
-            seen["released"] += 1
-        elif seg in puts:
-            assert ongoing == seg["label"] and seg["label"] not in done and ep.state[step, 6] >= 0.5
-            seen["holding"] += 1
-    assert min(seen.values()) >= len(puts), seen
+            seen["done"] += 1
+        else:
+            assert ongoing == seg["label"] and seg["label"] not in done
+            if seg["label"].startswith("put "):
+                assert ep.state[step, 6] >= 0.5  # still holding it
+            seen["under way"] += 1
+    assert min(seen.values()) >= len(finished), seen
 
 
 def test_trains_with_the_joint_state_and_warm_starts_on_a_grown_vocabulary(demos, tmp_path):

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from hirobot_sim.episodes import Episode
-from hirobot_sim.expert import plan
+from hirobot_sim.expert import plan, pose_at
 from hirobot_sim.scene import gripper_dims, sample_layout
 from hirobot_sim.tasks import TASKS, make_task
 
@@ -158,39 +158,50 @@ def build_vocab(texts) -> list[int]:
     return sorted(ids)
 
 
-def release_step(ep: Episode, seg: dict, arms: int) -> int | None:
-    """The step at which a segment that starts holding something lets it go for good (a put), or None.
-    The demos label a put until the arm has backed off; once released the put is done for the high
-    level (its next command is due), though the low level still finishes the motion."""
-    grippers = ep.state[seg["start"]:seg["end"], gripper_dims(arms)]
-    for g in grippers.T:
-        if g[0] >= 0.5 and g[-1] < 0.5:
-            return seg["start"] + int(np.flatnonzero(g >= 0.5)[-1]) + 1
+def done_step(ep: Episode, seg: dict, step: tuple) -> int | None:
+    """The control step from which a skill segment's skill is done for the high level, or None where
+    nothing in the state says so (go higher, home, a grasp that is tried again). The demos label a
+    skill until its motion ends; the closed loop's state reader (closed_loop.done_from_world) counts a
+    pick done once the gripper has closed on the object, a put once it lets go, a drive once the base
+    stands at its stop: from there the next command is due, though the low level still finishes the
+    lift, the back-off or the last centimetres. ``step``: the segment's plan step (label, kind, args...)."""
+    state = ep.state[seg["start"]:seg["end"]]
+    if step[1] == "drive":
+        arrived = pose_at(state[:, -3:], step[2])
+        return seg["start"] + int(np.flatnonzero(~arrived)[-1]) + 1 if arrived[-1] and not arrived.all() else None
+    arms = len(sample_layout(ep.domain, ep.seed).arms)
+    for g in state[:, gripper_dims(arms)].T >= 0.5:  # per arm: closed
+        if step[1] == "pick" and not g[0] and g[-1]:
+            return seg["start"] + int(np.flatnonzero(~g)[-1]) + 1
+        if step[1] == "place" and g[0] and not g[-1]:
+            return seg["start"] + int(np.flatnonzero(g)[-1]) + 1
     return None
 
 
 def planned_segments(ep: Episode):
-    """(layout, segment, commands done before it) for each skill segment of a demo that its task's plan
-    holds; injected corrective primitives are not high-level decisions and are left out."""
+    """(layout, segment, commands done before it, its plan step) for each skill segment of a demo that
+    its task's plan holds; injected corrective primitives are not high-level decisions and are left out."""
     layout = sample_layout(ep.domain, ep.seed)
-    planned = {step[0] for step in plan(layout, ep.task)}
+    steps = {step[0]: step for step in plan(layout, ep.task)}
     done = []
     for seg in ep.segments:
-        if seg["label"] in planned:
-            yield layout, seg, list(done)
+        if seg["label"] in steps:
+            yield layout, seg, list(done), steps[seg["label"]]
             done.append(seg["label"])
 
 
 def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
     """(frame index, commands done before, the ongoing command or None) inside each skill segment of
-    a demo; a frame after a put's release has the put done and nothing ongoing."""
-    for layout, seg, done in planned_segments(ep):
-        released = release_step(ep, seg, len(layout.arms))
+    a demo; a frame after the skill's done_step has it done and nothing ongoing."""
+    segments = list(planned_segments(ep))
+    for i, (layout, seg, done, step) in enumerate(segments):
+        retried = i + 1 < len(segments) and segments[i + 1][1]["label"] == seg["label"]  # the grasp failed
+        finished = None if retried else done_step(ep, seg, step)
         lo, hi = seg["start"] + MARGIN_STEPS, seg["end"] - MARGIN_STEPS
         frames = [f for f in range(len(ep.image_steps)) if lo <= ep.image_steps[f] <= hi and (
-            released is None or abs(int(ep.image_steps[f]) - released) > MARGIN_STEPS)]
+            finished is None or abs(int(ep.image_steps[f]) - finished) > MARGIN_STEPS)]
         for f in rng.sample(frames, min(per_segment, len(frames))):
-            if released is not None and ep.image_steps[f] > released:
+            if finished is not None and ep.image_steps[f] > finished:
                 yield f, done + [seg["label"]], None
             else:
                 yield f, list(done), seg["label"]
@@ -244,7 +255,7 @@ def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[
     a flat policy never sees). A flat policy gets those words instead of the command (closed_loop's
     ``flat`` methods give it the user's latest words)."""
     out = []
-    for layout, seg, done in planned_segments(ep):
+    for layout, seg, done, _ in planned_segments(ep):
         words = set()
         for _ in range(per_segment):
             for ex in generator.moment_examples(layout, done):

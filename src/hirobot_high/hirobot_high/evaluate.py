@@ -24,11 +24,10 @@ import sys
 import numpy as np
 
 from hirobot_sim.episodes import DemoDataset
-from hirobot_sim.expert import plan
 from hirobot_sim.scene import DOMAINS, sample_layout
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
-from .data import MARGIN_STEPS, build_examples, domain_skills, frame_state
+from .data import MARGIN_STEPS, build_examples, domain_skills, frame_state, planned_segments
 from .intent import acceptable_commands
 from .pgen import Generator
 
@@ -42,12 +41,6 @@ def make_policy(method: str, checkpoint: str | None, domain: str, affordances: b
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
     return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold)
-
-
-def planned_segments(ep) -> list:
-    layout = sample_layout(ep.domain, ep.seed)
-    planned = {s[0] for s in plan(layout, ep.task)}
-    return [s for s in ep.segments if s["label"] in planned]
 
 
 def frame_in(ep, segment) -> int:
@@ -101,7 +94,7 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
                                     f"generate it with `hirobot demos generate --domain {domain} --first-seed 1000`")
         ep = ds.episode(by_seed[item["seed"]])
         layout = sample_layout(domain, ep.seed)
-        segs = planned_segments(ep)
+        segs = [seg for _, seg, _, _ in planned_segments(ep)]
         k = min(item["done"], len(segs) - 1)
         done = [s["label"] for s in segs[:k]]
         frames = ep.images[OVERVIEW_CAMERA[domain]]

@@ -282,9 +282,14 @@ TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 
 def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:
     """Whether the mobile base stands at a stop pose (x, y, yaw): where a drive there is done."""
-    bx, by, byaw = world.base_pose()
-    return bool(np.hypot(bx - stop[0], by - stop[1]) < tolerance_m
-                and abs(np.angle(np.exp(1j * (byaw - stop[2])))) < tolerance_rad)
+    return bool(pose_at(world.base_pose(), stop, tolerance_m, tolerance_rad))
+
+
+def pose_at(pose, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1):
+    """base_at for base poses (..., 3) as x, y, yaw (a recorded demo's state[..., -3:]): bool (...)."""
+    pose = np.asarray(pose)
+    return (np.hypot(pose[..., 0] - stop[0], pose[..., 1] - stop[1]) < tolerance_m) & \
+        (np.abs(np.angle(np.exp(1j * (pose[..., 2] - stop[2])))) < tolerance_rad)
 
 
 def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:

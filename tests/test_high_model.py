@@ -311,6 +311,35 @@ def test_the_joint_state_token_tells_a_held_object_from_none_and_an_unknown_stat
         robot_state(np.zeros(16), 8)
 
 
+def test_an_utterance_first_model_says_its_answer_and_then_commands(tmp_path):
+    """HiVLMConfig.utterance_first: the answer is written utterance, then command; the runner decodes
+    them in that order, the command still inside the skill trie, handed out as soon as it is decoded."""
+    from hirobot_high.data import token_ids
+
+    model, cfg = make_model(utterance_first=True)
+    index = {t: i for i, t in enumerate(cfg.vocab)}
+    tokens = answer_tokens(SKILLS[1], UTTERANCES[1], cfg, index).tolist()
+    utt, cmd = [index[t] for t in token_ids(UTTERANCES[1])], [index[t] for t in token_ids(SKILLS[1])]
+    assert tokens[1:1 + len(utt)] == utt and tokens[2 + len(utt):-1] == cmd
+    conversations = [([["user", "clean the table"]], SKILLS[0], UTTERANCES[0]),
+                      ([["user", "clean the table"], ["user", "don't touch the red bowl"]], SKILLS[1], UTTERANCES[1])]
+    data = collate([sample(cfg, turns, command, said, 0) for turns, command, said in conversations])
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    for _ in range(150):
+        loss, _ = model(data)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    runner = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    image = (data["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    for turns, command, said in conversations:
+        handed = []
+        d = runner.decide(image, turns, on_command=handed.append)
+        assert (d.command, d.utterance) == (command, said) and handed == [command]
+        assert d.command_tokens == len(token_ids(command)) + 1 and d.utterance_tokens == len(token_ids(said)) + 1
+
+
 def test_batched_text_features_equal_the_ones_computed_one_at_a_time():
     from hirobot_high.data import precompute_text_features, sentence_features, user_features
     from hirobot_high.pgen import Example

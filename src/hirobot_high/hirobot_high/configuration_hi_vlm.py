@@ -38,6 +38,10 @@ class HiVLMConfig:
       vocab: the WordPiece ids the decoder can emit (a sub-vocabulary of MiniLM's, taken from the
         training targets: commands and utterances), stored with the checkpoint.
       max_command_tokens, max_utterance_tokens: decoding limits.
+      utterance_first: the answer is utterance then command (else command then utterance). The
+        command is then decoded given what the robot just said ("Ok, I'll leave the napkin."), where
+        decoded first the object the user named pulled the command to it; the low level gets it
+        ~10 tokens (~25 ms) later.
     Architecture
       d_model, n_heads, layers, ff_mult: the prefix-LM transformer (prefix bidirectional, suffix causal).
     Grounding
@@ -68,6 +72,7 @@ class HiVLMConfig:
     vocab: tuple = ()
     max_command_tokens: int = 16
     max_utterance_tokens: int = 32
+    utterance_first: bool = False
     scene_labels: tuple = ()
     scene_loss_weight: float = 1.0
     freeze_vision: bool = False

@@ -353,12 +353,14 @@ def encode_turns(turns: list, cfg: HiVLMConfig) -> dict:
 
 
 def answer_tokens(command: str, utterance: str, cfg: HiVLMConfig, index: dict) -> torch.Tensor:
-    """[CLS] command [SEP] utterance [SEP] as sub-vocabulary indices."""
+    """[CLS] command [SEP] utterance [SEP] as sub-vocabulary indices (utterance first with
+    cfg.utterance_first)."""
     cmd = token_ids(command)[: cfg.max_command_tokens]
     utt = token_ids(utterance)[: cfg.max_utterance_tokens] if utterance else []
     unk = index[100]
-    return torch.tensor([index[CLS]] + [index.get(t, unk) for t in cmd] + [index[SEP]]
-                        + [index.get(t, unk) for t in utt] + [index[SEP]])
+    first, second = (utt, cmd) if cfg.utterance_first else (cmd, utt)
+    return torch.tensor([index[CLS]] + [index.get(t, unk) for t in first] + [index[SEP]]
+                        + [index.get(t, unk) for t in second] + [index[SEP]])
 
 
 def collate(items: list) -> dict:

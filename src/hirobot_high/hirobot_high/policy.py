@@ -133,7 +133,8 @@ class HighLevelRunner:
         """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
         ``state``: the robot's joint state (World.state layout), used when the model takes it
         (HiVLMConfig.state_dim; None or not finite: decided without it).
-        ``on_command(label)`` is called as soon as the command is decoded, before the utterance."""
+        ``on_command(label)`` is called as soon as the command is decoded (before the utterance, unless
+        the model says it first: HiVLMConfig.utterance_first)."""
         t0 = time.perf_counter()
         item = encode_turns(turns, self.cfg)
         batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
@@ -146,36 +147,47 @@ class HighLevelRunner:
         t_prefill = time.perf_counter() - t0
         trie = self._afforded_trie(scene[0], turns) if self.affordances else self.trie
         sep = self.index[SEP]
-        token, pos = torch.tensor([self.index[CLS]]), 0
-        node, cmd = trie.root, []
-        while True:  # the command: only continuations that stay inside the skill trie
-            logits, cache, mask = self.model.step(token, pos, cache, mask)
-            pos += 1
-            allowed = torch.tensor(list(node))
-            choice = int(allowed[logits[0, allowed].argmax()])
-            node = node[choice]
-            if choice == sep:
-                break
-            cmd.append(choice)
-            token = torch.tensor([choice])
+        dec = {"token": torch.tensor([self.index[CLS]]), "pos": 0, "cache": cache, "mask": mask}
+
+        def next_logits():
+            logits, dec["cache"], dec["mask"] = self.model.step(dec["token"], dec["pos"], dec["cache"], dec["mask"])
+            dec["pos"] += 1
+            return logits[0]
+
+        def decode_command() -> tuple[str, int]:  # only continuations that stay inside the skill trie
+            node, cmd = trie.root, []
+            while True:
+                logits = next_logits()
+                allowed = torch.tensor(list(node))
+                choice = int(allowed[logits[allowed].argmax()])
+                node = node[choice]
+                dec["token"] = torch.tensor([choice])
+                if choice == sep:
+                    return trie.labels[tuple(cmd)], len(cmd) + 1
+                cmd.append(choice)
+
+        def decode_utterance() -> list[int]:  # free text
+            utt = []
+            for _ in range(self.cfg.max_utterance_tokens):
+                choice = int(next_logits().argmax())
+                dec["token"] = torch.tensor([choice])
+                if choice == sep:
+                    break
+                utt.append(choice)
+            dec["token"] = torch.tensor([sep])  # a cut-off utterance still ends the part
+            return utt
+
+        utt = decode_utterance() if self.cfg.utterance_first else None
+        command, cmd_tokens = decode_command()
         t_cmd = time.perf_counter() - t0
-        command = trie.labels[tuple(cmd)]
         if on_command is not None:
             on_command(command)
-        utt = []
-        token = torch.tensor([sep])
-        for _ in range(self.cfg.max_utterance_tokens):
-            logits, cache, mask = self.model.step(token, pos, cache, mask)
-            pos += 1
-            choice = int(logits[0].argmax())
-            if choice == sep:
-                break
-            utt.append(choice)
-            token = torch.tensor([choice])
+        if utt is None:
+            utt = decode_utterance()
         utterance = tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in utt]))
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
-        return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, len(cmd) + 1, len(utt) + 1)
+        return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, len(utt) + 1)
 
     def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
         issued = [text for who, text in turns if who == "command"]

@@ -33,7 +33,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
+from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
@@ -109,23 +109,23 @@ def done_from_world(world: World, reached: set | None = None) -> list[str]:
         shopped = bool(done or held) or at["shelf"] or at["table"]
         done = (["go to the shelf"] if shopped else []) + (["go to the table"] if at["table"] else []) + done
         if "basket" not in held and world.in_container("basket", "table"):  # the shopping is on the checkout table
-            done += ["pick up the basket", "put the basket on the table"]
+            done += [BASKET_PICK, BASKET_PUT]
     for h in held:
-        done.append("pick up the basket" if h == "basket" else pick_label(layout, h))
+        done.append(BASKET_PICK if h == "basket" else pick_label(layout, h))
     return done
 
 
 # --- the methods' high levels --------------------------------------------------------------------------
 class OracleHigh:
-    """The paper's expert human: always the oracle's command for the words so far."""
+    """The paper's expert human: always the oracle's command for the words so far and what is done."""
 
-    def __init__(self, world, reached: set | None = None):
-        self.world, self.reached = world, reached
+    def __init__(self, layout):
+        self.layout = layout
 
-    def decide(self, image, turns, intent=None):
+    def decide(self, image, turns, intent, done):
         from .policy import Decision
         try:
-            cmd = acceptable_commands(self.world.layout, intent, done_from_world(self.world, self.reached))[0]
+            cmd = acceptable_commands(self.layout, intent, done)[0]
         except IntentError:
             cmd = HOME
         return Decision(cmd, "", 0.0, 0.0, 0.0, 0, 0)
@@ -159,7 +159,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     intent = {"base": scenario["base"], "ops": list(scenario.get("ops", []))}
     low = _low(domain, method)
     reached = set()  # the grocery stops the base has stood at (done_from_world)
-    high = OracleHigh(world, reached) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
+    high = OracleHigh(layout) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
     command, last_high, trigger = None, -1e9, True
@@ -178,9 +178,9 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             command = turns[-1][1] if turns[-1][0] == "user" else command
         elif trigger or t - last_high >= HIGH_PERIOD_S:
             image = world.render(OVERVIEW_CAMERA[domain])
-            d = high.decide(image, turns, intent) if method == "oracle" else high.decide(image, turns, state=world.state())
-            lat.append(d.command_s)
             done = done_from_world(world, reached)
+            d = high.decide(image, turns, intent, done) if method == "oracle" else high.decide(image, turns, state=world.state())
+            lat.append(d.command_s)
             try:
                 ok = acceptable_commands(layout, intent, done)
             except IntentError:

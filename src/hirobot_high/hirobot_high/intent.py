@@ -17,7 +17,7 @@ from __future__ import annotations
 import collections
 
 from hirobot_sim.catalog import COLOR_FAMILIES
-from hirobot_sim.expert import pick_label, place_label, plan
+from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, pick_label, place_label, plan
 from hirobot_sim.scene import Layout
 from hirobot_sim.tasks import TaskSpec, make_task
 
@@ -94,7 +94,7 @@ def held_object(layout: Layout, done: list[str]) -> str | None:
     if not done or not done[-1].startswith("pick up"):
         return None
     label = done[-1]
-    if label == "pick up the basket":
+    if label == BASKET_PICK:
         return "basket"
     cands = [o.id for o in layout.objects if pick_label(layout, o.id) == label]
     return cands[0] if cands else None
@@ -164,7 +164,7 @@ def acceptable_commands(layout: Layout, intent: dict, done: list[str]) -> list[s
         return [HOME]
     held = held_object(layout, done)
     if held == "basket":
-        return ["put the basket on the table"]
+        return [BASKET_PUT]
     if held is not None:
         first_bread = "put the bread on the cutting board" not in done
         return [place_label(layout, held, spec.targets.get(held) or natural_destination(layout, held), first_bread)]
@@ -174,7 +174,7 @@ def acceptable_commands(layout: Layout, intent: dict, done: list[str]) -> list[s
     ok = [steps[0]]
     if steps[0].startswith("pick up") and steps[0] != "pick up one slice of bread":  # bread order matters
         for s in steps[1:]:
-            if not s.startswith("pick up") or s in ("pick up the basket", "pick up one slice of bread"):
+            if not s.startswith("pick up") or s in (BASKET_PICK, "pick up one slice of bread"):
                 break
             ok.append(s)
     return ok

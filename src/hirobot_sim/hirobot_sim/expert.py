@@ -278,6 +278,7 @@ def place_label(layout: Layout, obj_id: str, dest: str, first_bread: bool = True
 BASKET_SLOTS = [(-0.05, -0.07), (-0.05, 0.07), (0.05, -0.07), (0.05, 0.07), (0.0, 0.0), (-0.05, 0.0), (0.05, 0.0)]
 SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
+BASKET_PICK, BASKET_PUT = "pick up the basket", "put the basket on the table"  # the grocery checkout
 
 
 def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:
@@ -302,8 +303,8 @@ def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
     for obj_id, dest in spec.targets.items():
         if obj_id == "basket":
             steps.append(("go to the table", "drive", TABLE_STOP))
-            steps.append(("pick up the basket", "pick", obj_id))
-            steps.append(("put the basket on the table", "place", obj_id, dest))
+            steps.append((BASKET_PICK, "pick", obj_id))
+            steps.append((BASKET_PUT, "place", obj_id, dest))
             continue
         steps.append((pick_label(layout, obj_id), "pick", obj_id))
         steps.append((place_label(layout, obj_id, dest, first_bread), "place", obj_id, dest))

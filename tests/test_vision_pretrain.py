@@ -22,17 +22,22 @@ def test_a_random_view_puts_away_exactly_the_objects_it_says_are_done(domain):
     world = World(domain, vision_pretrain.FIRST_SEED + 7)
     start = vision_pretrain.start_state(world)
     rng = np.random.default_rng(0)
-    seen_done = seen_left = 0
-    for _ in range(6):
+    seen_done = seen_left = seen_held = 0
+    for _ in range(10):
         remaining = vision_pretrain.random_view(world, rng, start)
         for o in world.layout.objects:
             if o.id in remaining:  # where the layout put it
                 assert np.linalg.norm(world.position(o.id)[:2] - np.array(o.pos[:2])) < 0.03, o.id
                 seen_left += 1
+            elif o.id in world.held:  # taken: in that gripper, closed on it
+                arm = world.held.index(o.id)
+                assert np.linalg.norm(world.position(o.id) - world.grip_position(arm)) < 0.005
+                assert world.state()[7 * arm + 6] > 0.5
+                seen_held += 1
             else:
                 assert world.in_container(o.id, natural_destination(world.layout, o.id)), (o.id, world.position(o.id))
                 seen_done += 1
-    assert seen_done and seen_left
+    assert seen_done and seen_left and seen_held
     world.close()
 
 

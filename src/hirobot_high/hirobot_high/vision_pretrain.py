@@ -6,13 +6,14 @@ every scene it renders, so the encoder first learns to see: for each pick comman
 is that object still to be picked in this image. Thousands of random layouts (seeds from
 ``FIRST_SEED``, far from the demos' and the held-out ones), each seen several times with a random share
 of its objects already put away where the task puts them (the bin, the box, the sandwich stack, the
-basket), the arms in random poses over the table (occlusion), the grocery base at the start, the shelf
-or the checkout table. The head reads the very image tokens the VLM's prefix gets, so what it learns
+basket), the arms in random poses over the table (occlusion), some holding an object (taken, not still
+to pick), the grocery base at the start, the shelf or the checkout table. The head reads the very image tokens the VLM's prefix gets, so what it learns
 is there for the VLM; ``hirobot_high.train --vision`` then trains the VLM on top of the frozen encoder,
 and decoding keeps to what the head sees (``affordances``, policy.py).
 
   python -m hirobot_high.vision_pretrain render --out scenes --layouts 5000,2500,2500 --workers 2
   python -m hirobot_high.vision_pretrain train --scenes scenes --out checkpoints/high_vision   # 3000 steps of 64
+  python -m hirobot_high.vision_pretrain train --scenes scenes --out NEW --init OLD --head-only   # the head alone
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ FIRST_SEED = 100_000      # layouts of the pretraining scenes: never a demo's (0
 SHARD_LAYOUTS = 50        # layouts per file: the unit of resuming
 HELD_OUT_SHARDS = 1       # per domain, the last shard is kept out of training (its AUC is reported)
 OTHER_DOMAIN_WEIGHT = 0.05
+HELD_SHARE = 0.3          # per arm, the share of views with an object in its gripper (taken: not still to pick)
 # a small conv net learns fast here: a higher rate, and an EMA that keeps up (0.999 trailed by ~1000
 # steps, held-out AUC 0.58 where the raw weights had 0.97)
 PRETRAIN_DEFAULTS = {"lr": 1e-3, "ema_decay": 0.99}
@@ -62,6 +64,7 @@ def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
     world.data.ctrl[:] = ctrl  # else the arms drive to the last view's pose while objects settle
     world.data.qvel[:] = 0.0
     world.attached = dict(attached)
+    world.held = [None] * len(world.arms)
     lay = world.layout
     objects = [o.id for o in lay.objects]
     done_share = rng.uniform(0.0, 1.0)
@@ -101,6 +104,11 @@ def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
             except IKError:
                 pass
         world.set_arm_configuration(arm, q + rng.normal(0, 0.05, q.shape))
+    # an object in a gripper is taken, wherever it is: the put gate asks the head whether the picked
+    # object still lies there, and one held low over the table, never shown before, looked it
+    for arm in range(len(world.arms)):
+        if remaining and rng.random() < HELD_SHARE:
+            world.hold(arm, remaining.pop(int(rng.integers(len(remaining)))))
     return set(remaining)
 
 
@@ -296,6 +304,10 @@ def main(argv=None) -> int:
     t.add_argument("--config", default="{}", help="JSON overrides of HiVLMConfig fields")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=0)
+    t.add_argument("--init", help="start from this pretrained vision checkpoint (its config; --config is ignored)")
+    t.add_argument("--head-only", action="store_true",
+                   help="train the grounding head alone on the --init encoder: a VLM trained on that encoder "
+                        "keeps the image features it knows, and takes the new head with a warm start")
     args = ap.parse_args(argv)
 
     if args.cmd == "render":
@@ -312,9 +324,18 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     labels, train_shards, held = load_shards(args.scenes)
-    cfg = HiVLMConfig(scene_labels=labels, **{**PRETRAIN_DEFAULTS, **json.loads(args.config)})
+    if args.head_only and not args.init:
+        ap.error("--head-only trains the head on a pretrained encoder: give it --init")
+    if args.init:
+        model = load_vision(args.init)
+        cfg = model.cfg
+        if list(cfg.scene_labels) != labels:
+            raise SystemExit(f"--init {args.init} was trained on other scene labels than {args.scenes} holds")
+        model.image_encoder.requires_grad_(not args.head_only)
+    else:
+        cfg = HiVLMConfig(scene_labels=labels, **{**PRETRAIN_DEFAULTS, **json.loads(args.config)})
+        model = ScenePretrainer(cfg)
     data = Scenes([s for d in DOMAINS for s in train_shards[d]])
-    model = ScenePretrainer(cfg)
     print(f"{len(data)} training scenes, {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters",
           file=sys.stderr)
 

@@ -159,6 +159,17 @@ class World:
         self.data.ctrl[self.arm_ctrl[arm]] = q
         mujoco.mj_forward(self.model, self.data)  # cameras too
 
+    def hold(self, arm: int, name: str, closed: float = 0.9) -> None:
+        """Pose a free object in an arm's gripper, fingers ``closed`` (0 open .. 1 shut), moving with the
+        hand from now on: the world as right after a grasp."""
+        for finger in ("finger_l", "finger_r"):
+            self.data.qpos[self.model.jnt_qposadr[self.model.joint(f"{self.arms[arm]}{finger}").id]] = (1 - closed) * GRIPPER_OPEN
+        self.data.ctrl[self.grip_ctrl[arm]] = (1 - closed) * GRIPPER_OPEN
+        mujoco.mj_forward(self.model, self.data)
+        self.set_object_position(name, self.grip_position(arm))
+        self._attach(name, self.hand_body[arm])
+        self.held[arm] = name
+
     def settle(self, seconds: float = 0.2) -> None:
         """Let the physics run with the robot holding still (objects come to rest)."""
         for _ in range(int(seconds / self.model.opt.timestep)):

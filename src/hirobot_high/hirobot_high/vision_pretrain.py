@@ -40,7 +40,7 @@ FIRST_SEED = 100_000      # layouts of the pretraining scenes: never a demo's (0
 SHARD_LAYOUTS = 50        # layouts per file: the unit of resuming
 HELD_OUT_SHARDS = 1       # per domain, the last shard is kept out of training (its AUC is reported)
 OTHER_DOMAIN_WEIGHT = 0.05
-HELD_SHARE = 0.3          # per arm, the share of views with an object in its gripper (taken: not still to pick)
+HELD_SHARE = 0.3          # per arm, the share of views just after a grasp, made or missed
 # a small conv net learns fast here: a higher rate, and an EMA that keeps up (0.999 trailed by ~1000
 # steps, held-out AUC 0.58 where the raw weights had 0.97)
 PRETRAIN_DEFAULTS = {"lr": 1e-3, "ema_decay": 0.99}
@@ -104,11 +104,24 @@ def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
             except IKError:
                 pass
         world.set_arm_configuration(arm, q + rng.normal(0, 0.05, q.shape))
-    # an object in a gripper is taken, wherever it is: the put gate asks the head whether the picked
-    # object still lies there, and one held low over the table, never shown before, looked it
+    # the moment after a grasp: the put gate asks the head whether the picked object still lies there,
+    # and one held low over the table looked it. Half of these views hold it (taken, lifted 0-15 cm),
+    # half have the fingers closed a few cm beside it (a missed grasp: still to pick)
     for arm in range(len(world.arms)):
         if remaining and rng.random() < HELD_SHARE:
-            world.hold(arm, remaining.pop(int(rng.integers(len(remaining)))))
+            o = remaining[int(rng.integers(len(remaining)))]
+            taken = rng.random() < 0.5
+            offset = [0.0, 0.0, rng.uniform(0.0, 0.15)] if taken else \
+                [*rng.choice([-1, 1], 2) * rng.uniform(0.03, 0.1, 2), rng.uniform(0.0, 0.05)]
+            try:
+                world.set_arm_configuration(arm, solve_ik(world, arm, world.position(o) + offset, iters=60))
+            except IKError:
+                continue
+            if taken:
+                world.hold(arm, o)
+                remaining.remove(o)
+            else:
+                world.close_gripper(arm)
     return set(remaining)
 
 

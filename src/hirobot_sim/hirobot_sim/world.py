@@ -159,13 +159,17 @@ class World:
         self.data.ctrl[self.arm_ctrl[arm]] = q
         mujoco.mj_forward(self.model, self.data)  # cameras too
 
-    def hold(self, arm: int, name: str, closed: float = 0.9) -> None:
-        """Pose a free object in an arm's gripper, fingers ``closed`` (0 open .. 1 shut), moving with the
-        hand from now on: the world as right after a grasp."""
+    def close_gripper(self, arm: int, closed: float = 0.9) -> None:
+        """Pose an arm's fingers ``closed`` (0 open .. 1 shut), and hold them there."""
         for finger in ("finger_l", "finger_r"):
             self.data.qpos[self.model.jnt_qposadr[self.model.joint(f"{self.arms[arm]}{finger}").id]] = (1 - closed) * GRIPPER_OPEN
         self.data.ctrl[self.grip_ctrl[arm]] = (1 - closed) * GRIPPER_OPEN
         mujoco.mj_forward(self.model, self.data)
+
+    def hold(self, arm: int, name: str) -> None:
+        """Pose a free object in an arm's closed gripper, moving with the hand from now on: the world
+        as right after a grasp."""
+        self.close_gripper(arm)
         self.set_object_position(name, self.grip_position(arm))
         self._attach(name, self.hand_body[arm])
         self.held[arm] = name

@@ -86,6 +86,29 @@ def test_pretraining_runs_end_to_end_and_the_vlm_keeps_the_encoder_frozen(tmp_pa
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and not {k for k in changed if k.split(".")[0] in vision_pretrain.VISION_PARTS}
 
+    # the head alone, trained again on that encoder, goes into the trained VLM; nothing else changes
+    from hirobot_common.checkpoint import save_checkpoint
+    from hirobot_high.policy import load_high_level
+
+    head_only = tmp_path / "head_only"
+    assert vision_pretrain.main(["train", "--scenes", str(scenes), "--out", str(head_only), "--steps", "3",
+                                 "--batch-size", "4", "--init", str(out), "--head-only"]) == 0
+    new_head = vision_pretrain.load_vision(head_only).state_dict()
+    old_head = vision.state_dict()
+    assert all(torch.equal(new_head[k], old_head[k]) for k in new_head if k.startswith("image_encoder."))
+    assert not all(torch.equal(new_head[k], old_head[k]) for k in new_head if k.startswith("scene_head."))
+    save_checkpoint(model, tmp_path / "vlm", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    assert vision_pretrain.main(["install-head", "--vision", str(head_only), "--vlm", str(tmp_path / "vlm"),
+                                 "--out", str(tmp_path / "vlm_new")]) == 0
+    installed = load_high_level(tmp_path / "vlm_new")[0].state_dict()
+    for k, v in model.state_dict().items():
+        assert torch.equal(installed[k], new_head[k] if k.startswith("scene_head.") else v), k
+    with pytest.raises(SystemExit, match="not the one"):  # a head of another encoder
+        other = tmp_path / "other"
+        assert vision_pretrain.main(["train", "--scenes", str(scenes), "--out", str(other), "--steps", "2",
+                                     "--batch-size", "4", "--config", small, "--seed", "1"]) == 0
+        vision_pretrain.install_head(other, tmp_path / "vlm", tmp_path / "x")
+
 
 def test_missing_scenes_or_a_wrong_checkpoint_fail_clearly(tmp_path):
     from hirobot_common.checkpoint import CheckpointError

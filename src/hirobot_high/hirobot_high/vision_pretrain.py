@@ -14,6 +14,7 @@ and decoding keeps to what the head sees (``affordances``, policy.py).
   python -m hirobot_high.vision_pretrain render --out scenes --layouts 5000,2500,2500 --workers 2
   python -m hirobot_high.vision_pretrain train --scenes scenes --out checkpoints/high_vision   # 3000 steps of 64
   python -m hirobot_high.vision_pretrain train --scenes scenes --out NEW --init OLD --head-only   # the head alone
+  python -m hirobot_high.vision_pretrain install-head --vision NEW --vlm checkpoints/high --out OUT
 """
 
 from __future__ import annotations
@@ -300,6 +301,36 @@ def evaluate_scenes(model, shard: dict, batch: int = 64) -> dict:
             "n": int(len(probs))}
 
 
+def install_head(vision, vlm, out) -> int:
+    """Copy the VLM checkpoint ``vlm`` to ``out`` with the grounding head of the vision checkpoint
+    ``vision`` (trained --head-only on the encoder the VLM has): the affordances and the scene token
+    then read the new head, and the rest of the VLM stays as trained. Returns the tensors replaced."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    vision, vlm, out = pathlib.Path(vision), pathlib.Path(vlm), pathlib.Path(out)
+    head = load_vision(vision).state_dict()
+    from .policy import load_high_level
+    model, _ = load_high_level(vlm)  # a clear error for a missing or broken checkpoint
+    weights = load_file(str(vlm / "model.safetensors"))
+    for name, tensor in head.items():
+        if name not in weights or weights[name].shape != tensor.shape:
+            raise SystemExit(f"{vlm} has no {name} of shape {tuple(tensor.shape)}: not a VLM made with this vision")
+        if name.startswith("image_encoder.") and not torch.equal(weights[name], tensor):
+            raise SystemExit(f"{vision}'s image encoder is not the one {vlm} was trained on ({name} differs): "
+                             "a head only fits its own encoder; train the VLM on this vision instead")
+    replaced = [name for name in head if name.startswith("scene_head.")]
+    weights.update({name: head[name].contiguous() for name in replaced})
+    out.mkdir(parents=True, exist_ok=True)
+    if out.resolve() != vlm.resolve():
+        for f in vlm.iterdir():
+            if f.is_file() and f.name != "model.safetensors":
+                shutil.copy(f, out / f.name)
+    save_file(weights, str(out / "model.safetensors"))
+    return len(replaced)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -321,8 +352,15 @@ def main(argv=None) -> int:
     t.add_argument("--head-only", action="store_true",
                    help="train the grounding head alone on the --init encoder: a VLM trained on that encoder "
                         "keeps the image features it knows, and takes the new head with a warm start")
+    h = sub.add_parser("install-head", help="put a --head-only trained grounding head into a trained VLM")
+    h.add_argument("--vision", required=True)
+    h.add_argument("--vlm", required=True)
+    h.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
+    if args.cmd == "install-head":
+        print(f"{install_head(args.vision, args.vlm, args.out)} head tensors from {args.vision} in {args.out}", file=sys.stderr)
+        return 0
     if args.cmd == "render":
         counts = [int(n) for n in args.layouts.split(",")]
         if len(counts) != len(DOMAINS):

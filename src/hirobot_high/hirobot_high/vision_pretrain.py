@@ -393,7 +393,8 @@ def main(argv=None) -> int:
     def save(ema, step):
         scores = {d: evaluate_scenes(ema, held[d][0]) for d in DOMAINS if held[d]}
         print(f"step {step}: held-out scenes {json.dumps(scores)}", file=sys.stderr, flush=True)
-        save_checkpoint(ema, args.out, "hi_vision", meta={"step": step, "scenes": len(data), "held_out": scores})
+        save_checkpoint(ema, args.out, "hi_vision", meta={"step": step, "scenes": len(data), "held_out": scores,
+                                                         "init": args.init, "head_only": args.head_only})
 
     train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           save_every=500, title="still-to-pick BCE")

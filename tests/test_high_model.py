@@ -33,6 +33,20 @@ def sample(cfg, turns, command, utterance, seed=0):
     return item
 
 
+def overfit_runner(model, data, path):
+    """Fit ``model`` to the batch ``data`` (150 AdamW steps), save it at ``path``: (its runner, without
+    affordances, and the batch's first image as the (H, W, 3) uint8 a camera would give)."""
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    for _ in range(150):
+        loss, _ = model(data)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    save_checkpoint(model, path, "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    image = (data["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    return HighLevelRunner(path, "table_bussing", affordances=False), image
+
+
 @pytest.mark.parametrize("scene_labels", [(), ("pick up the red bowl", "pick up the blue plate")])
 def test_cached_decoding_matches_the_full_blockwise_masked_forward_pass(scene_labels):
     model, cfg = make_model(scene_labels=scene_labels)  # with a grounding head: its scene token in the prefix
@@ -287,15 +301,7 @@ def test_the_joint_state_token_tells_a_held_object_from_none_and_an_unknown_stat
         item["state"], item["state_known"] = robot_state(state, cfg.state_dim), True
         items.append(item)
     data = collate(items)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
-    for _ in range(150):
-        loss, _ = model(data)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
-    runner = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
-    image = (data["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    runner, image = overfit_runner(model, data, tmp_path / "ck")
     assert runner.decide(image, turns, state=held).command == SKILLS[2]
     assert runner.decide(image, turns, state=empty).command == SKILLS[0]
     # no state, or a NaN one: the token is masked, exactly as if the model had none to read
@@ -324,15 +330,7 @@ def test_an_utterance_first_model_says_its_answer_and_then_commands(tmp_path):
     conversations = [([["user", "clean the table"]], SKILLS[0], UTTERANCES[0]),
                       ([["user", "clean the table"], ["user", "don't touch the red bowl"]], SKILLS[1], UTTERANCES[1])]
     data = collate([sample(cfg, turns, command, said, 0) for turns, command, said in conversations])
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, betas=(0.9, 0.95), weight_decay=0.0)
-    for _ in range(150):
-        loss, _ = model(data)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
-    runner = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
-    image = (data["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    runner, image = overfit_runner(model, data, tmp_path / "ck")
     for turns, command, said in conversations:
         handed = []
         d = runner.decide(image, turns, on_command=handed.append)

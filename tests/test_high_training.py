@@ -97,14 +97,15 @@ def test_a_skill_is_done_from_the_step_the_scorer_counts_it_in_every_domain():
                 segments.append({"label": label, "start": k, "end": k + 1})
         ep = types.SimpleNamespace(domain=domain, seed=1000, task=spec, segments=segments,
                                    state=np.stack([state for _, state, _ in rows]))
-        for _, seg, done, step in planned_segments(ep):
+        for layout, seg, done, step in planned_segments(ep):
             counted = next((k for k in range(seg["start"], len(rows))
                             if rows[k][2].count(seg["label"]) > done.count(seg["label"])), None)
             if step[1] == "home":
-                assert done_step(ep, seg, step) is None and counted is None
+                assert done_step(ep, seg, step, layout) is None and counted is None
                 continue
             assert seg["start"] < counted < seg["end"] - 10, (domain, seg, counted)  # before the motion ends
-            assert abs(done_step(ep, seg, step) - counted) <= 2, (domain, seg, done_step(ep, seg, step), counted)
+            finished = done_step(ep, seg, step, layout)
+            assert abs(finished - counted) <= 2, (domain, seg, finished, counted)
             kinds.add(step[1])
     assert kinds == {"pick", "place", "drive"}
 
@@ -116,7 +117,7 @@ def test_frames_after_a_skill_is_done_ask_for_the_next_command(demos):
     from hirobot_sim.episodes import DemoDataset
 
     ep = DemoDataset(demos).episode(0)
-    finished = {seg["label"]: done_step(ep, seg, step) for _, seg, _, step in planned_segments(ep)}
+    finished = {seg["label"]: done_step(ep, seg, step, layout) for layout, seg, _, step in planned_segments(ep)}
     seen = {"under way": 0, "done": 0}
     for frame, done, ongoing in moments(ep, random.Random(0), per_segment=50):
         step = int(ep.image_steps[frame])

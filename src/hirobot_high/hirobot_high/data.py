@@ -158,19 +158,19 @@ def build_vocab(texts) -> list[int]:
     return sorted(ids)
 
 
-def done_step(ep: Episode, seg: dict, step: tuple) -> int | None:
+def done_step(ep: Episode, seg: dict, step: tuple, layout) -> int | None:
     """The control step from which a skill segment's skill is done for the high level, or None where
     nothing in the state says so (go higher, home, a grasp that is tried again). The demos label a
     skill until its motion ends; the closed loop's state reader (closed_loop.done_from_world) counts a
     pick done once the gripper has closed on the object, a put once it lets go, a drive once the base
     stands at its stop: from there the next command is due, though the low level still finishes the
-    lift, the back-off or the last centimetres. ``step``: the segment's plan step (label, kind, args...)."""
+    lift, the back-off or the last centimetres. ``step``: the segment's plan step (label, kind, args...),
+    ``layout``: the episode's (planned_segments yields both)."""
     state = ep.state[seg["start"]:seg["end"]]
     if step[1] == "drive":
         arrived = pose_at(state[:, -3:], step[2])
         return seg["start"] + int(np.flatnonzero(~arrived)[-1]) + 1 if arrived[-1] and not arrived.all() else None
-    arms = len(sample_layout(ep.domain, ep.seed).arms)
-    for g in state[:, gripper_dims(arms)].T >= 0.5:  # per arm: closed
+    for g in state[:, gripper_dims(len(layout.arms))].T >= 0.5:  # per arm: closed
         if step[1] == "pick" and not g[0] and g[-1]:
             return seg["start"] + int(np.flatnonzero(~g)[-1]) + 1
         if step[1] == "place" and g[0] and not g[-1]:
@@ -196,7 +196,7 @@ def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
     segments = list(planned_segments(ep))
     for i, (layout, seg, done, step) in enumerate(segments):
         retried = i + 1 < len(segments) and segments[i + 1][1]["label"] == seg["label"]  # the grasp failed
-        finished = None if retried else done_step(ep, seg, step)
+        finished = None if retried else done_step(ep, seg, step, layout)
         lo, hi = seg["start"] + MARGIN_STEPS, seg["end"] - MARGIN_STEPS
         frames = [f for f in range(len(ep.image_steps)) if lo <= ep.image_steps[f] <= hi and (
             finished is None or abs(int(ep.image_steps[f]) - finished) > MARGIN_STEPS)]

@@ -307,13 +307,14 @@ def install_head(vision, vlm, out) -> int:
     then read the new head, and the rest of the VLM stays as trained. Returns the tensors replaced."""
     import shutil
 
-    from safetensors.torch import load_file, save_file
+    from hirobot_common.checkpoint import save_checkpoint
+
+    from .policy import load_high_level
 
     vision, vlm, out = pathlib.Path(vision), pathlib.Path(vlm), pathlib.Path(out)
     head = load_vision(vision).state_dict()
-    from .policy import load_high_level
-    model, _ = load_high_level(vlm)  # a clear error for a missing or broken checkpoint
-    weights = load_file(str(vlm / "model.safetensors"))
+    model, meta = load_high_level(vlm)  # a clear error for a missing or broken checkpoint
+    weights = model.state_dict()
     for name, tensor in head.items():
         if name not in weights or weights[name].shape != tensor.shape:
             raise SystemExit(f"{vlm} has no {name} of shape {tuple(tensor.shape)}: not a VLM made with this vision")
@@ -321,13 +322,13 @@ def install_head(vision, vlm, out) -> int:
             raise SystemExit(f"{vision}'s image encoder is not the one {vlm} was trained on ({name} differs): "
                              "a head only fits its own encoder; train the VLM on this vision instead")
     replaced = [name for name in head if name.startswith("scene_head.")]
-    weights.update({name: head[name].contiguous() for name in replaced})
+    model.load_state_dict({**weights, **{name: head[name] for name in replaced}})
     out.mkdir(parents=True, exist_ok=True)
-    if out.resolve() != vlm.resolve():
+    if out.resolve() != vlm.resolve():  # its logs and reports go along
         for f in vlm.iterdir():
-            if f.is_file() and f.name != "model.safetensors":
+            if f.is_file() and f.name not in ("config.json", "model.safetensors"):
                 shutil.copy(f, out / f.name)
-    save_file(weights, str(out / "model.safetensors"))
+    save_checkpoint(model, out, "hi_vlm", meta=meta)
     return len(replaced)
 
 

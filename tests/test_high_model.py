@@ -371,3 +371,42 @@ def test_the_user_sentence_token_ends_each_user_turn_and_brings_paraphrases_clos
     model, model_cfg = make_model(user_sentence_token=True)
     batch = collate([sample(model_cfg, turns, SKILLS[3], "")])
     assert torch.isfinite(model(batch)[0]).all()
+
+
+@pytest.mark.parametrize("utterance_first", [False, True])
+def test_command_loss_weight_weighs_the_command_tokens_in_either_answer_order(utterance_first):
+    """HiVLMConfig.command_loss_weight: the command's tokens and its [SEP] count k times in the mean
+    next-token loss, wherever the command stands in the answer."""
+    import torch.nn.functional as F
+    from hirobot_high.data import token_ids
+
+    batch = None
+    losses = {}
+    for k in (1.0, 4.0):
+        model, cfg = make_model(utterance_first=utterance_first, command_loss_weight=k)
+        model.eval()
+        if batch is None:
+            batch = collate([sample(cfg, [["user", "clean the table"]], SKILLS[0], UTTERANCES[0], 0),
+                             sample(cfg, [["user", "not the red bowl"]], SKILLS[1], UTTERANCES[2], 1)])
+        losses[k] = model(batch)[0].item()
+    # by hand: per-token cross-entropy of the same (seeded, identical) model, command positions known
+    model, cfg = make_model(utterance_first=utterance_first)
+    model.eval()
+    prefix, pmask, _ = model.embed_prefix(batch)
+    answer = batch["suffix"]
+    x = torch.cat([prefix, model.embed_answer(answer[:, :-1])], dim=1)
+    p, s = prefix.shape[1], answer.shape[1] - 1
+    mask = torch.zeros(2, p + s, p + s, dtype=torch.bool)
+    mask[:, :, :p] = pmask[:, None]
+    mask[:, p:, p:] = torch.ones(s, s, dtype=torch.bool).tril()
+    for layer in model.layers:
+        x, _ = layer(x, mask[:, None])
+    ce = F.cross_entropy(model.logits(x[:, p:]).transpose(1, 2), answer[:, 1:], reduction="none").detach()
+    total = weight = 0.0
+    for row, (command, said) in enumerate([(SKILLS[0], UTTERANCES[0]), (SKILLS[1], UTTERANCES[2])]):
+        n_cmd, n_utt = len(token_ids(command)) + 1, len(token_ids(said)) + 1
+        w = [4.0] * n_cmd + [1.0] * n_utt if not utterance_first else [1.0] * n_utt + [4.0] * n_cmd
+        total += float((ce[row, :len(w)] * torch.tensor(w)).sum())
+        weight += sum(w)
+    assert losses[4.0] == pytest.approx(total / weight, rel=1e-5)
+    assert losses[4.0] != pytest.approx(losses[1.0], rel=1e-3)

@@ -42,6 +42,10 @@ class HiVLMConfig:
         command is then decoded given what the robot just said ("Ok, I'll leave the napkin."), where
         decoded first the object the user named pulled the command to it; the low level gets it
         ~10 tokens (~25 ms) later.
+      command_loss_weight: the command's tokens (its [SEP] included) weigh this much in the mean
+        next-token loss, the utterance's 1. The errors that count are one token of the command (which
+        object); averaged with ~10 utterance tokens copied from the user's words, it is a small share
+        of the loss.
     Architecture
       d_model, n_heads, layers, ff_mult: the prefix-LM transformer (prefix bidirectional, suffix causal).
     Grounding
@@ -73,6 +77,7 @@ class HiVLMConfig:
     max_command_tokens: int = 16
     max_utterance_tokens: int = 32
     utterance_first: bool = False
+    command_loss_weight: float = 1.0
     scene_labels: tuple = ()
     scene_loss_weight: float = 1.0
     freeze_vision: bool = False

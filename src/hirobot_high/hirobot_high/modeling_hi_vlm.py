@@ -202,7 +202,13 @@ class HiVLM(nn.Module):
         logits = self.logits(x[:, p:])
         target, valid = answer[:, 1:], amask[:, 1:]
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
-        loss = (loss * valid.reshape(-1).float()).sum() / valid.sum().clamp_min(1)
+        weight = valid.float()
+        if self.cfg.command_loss_weight != 1.0:
+            sep = target == self.cfg.vocab.index(SEP)
+            part = sep.long().cumsum(1) - sep.long()  # 0: the first part (its [SEP] included), 1: the second
+            command = part == (1 if self.cfg.utterance_first else 0)
+            weight = weight * torch.where(command, self.cfg.command_loss_weight, 1.0)
+        loss = (loss * weight.reshape(-1)).sum() / weight.sum().clamp_min(1)
         info = {"loss": float(loss.detach())}
         if scene_logits is not None and "scene" in batch:
             weight = batch["scene_weight"]

@@ -107,8 +107,10 @@ def test_a_second_interjection_is_read_on_top_of_the_first():
                                                                                       "situated_correction"):
                     assert len(ex.intent["ops"]) >= 2, ex
     assert len(follow) > 15
-    # the demo's case: "that's not trash", answered, then a stop
-    assert follow[("situated_correction", "stop")] > 0
+    # the demo's case: "that's not trash", answered, then a stop (a rare draw: more bussing seeds until one)
+    more = (ex for layout, done, exs in walk(gen, "table_bussing", seeds=range(6, 40)) for ex in exs)
+    assert follow[("situated_correction", "stop")] > 0 or any(
+        (ex.follows, ex.scenario) == ("situated_correction", "stop") for ex in more)
     layout = sample_layout("table_bussing", 1004)
     held = ["pick up the white take-out container", "put the take-out container in the trash bin", "pick up the white bowl"]
     both = {"base": "only_trash", "ops": [["correct_held"], ["finish"]]}

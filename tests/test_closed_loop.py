@@ -8,8 +8,8 @@ import json
 import numpy as np
 
 from conftest import run_hirobot
-from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize
-from hirobot_high.intent import HOME, acceptable_commands
+from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize, task_progress
+from hirobot_high.intent import HOME, acceptable_commands, choice_specs
 from hirobot_sim.expert import SHELF_STOP, run_task
 from hirobot_sim.tasks import make_task, score_world
 from hirobot_sim.world import World
@@ -61,6 +61,34 @@ def test_grocery_drives_count_once_the_base_stands_at_the_stop():
     assert done_from_world(fresh, been) == ["go to the shelf"] and been == {"shelf"}
     fresh.data.qpos[fresh.base_qpos] -= 0.2
     assert done_from_world(fresh, been) == ["go to the shelf"] and done_from_world(fresh) == []
+
+
+def test_any_choice_the_words_allow_is_accepted_and_scored():
+    """"Two sweet things": the library's task takes the first two sweets on the shelf, but the user
+    asked for any two. The expert fetches another pair: each of its commands is acceptable at the
+    moment it is issued, the basket stops at two, and TP is full with no violation."""
+    world = World("grocery", 1001, render=False)
+    intent = {"base": "sweet:2", "ops": []}
+    library, *others = choice_specs(world.layout, "sweet:2")
+    assert len(others) >= 3 and all(len(s.targets) == 3 for s in others)  # two sweets and the basket
+    other = others[-1]
+    assert set(other.targets) != set(library.targets)
+    issued, judged = [], []
+
+    def on_step(action, label):
+        if label not in issued:  # the moment the expert starts a skill: what the oracle would accept then
+            issued.append(label)
+            judged.append((label, acceptable_commands(world.layout, intent, done_from_world(world, reached))))
+
+    reached: set = set()
+    run_task(world, other, rng=np.random.default_rng(0), primitive_prob=0.0, on_step=on_step)
+    assert all(label in ok for label, ok in judged if label != HOME), judged
+    picked = [label for label, _ in judged if label.startswith("pick up") and label != "pick up the basket"]
+    assert len(picked) == 2
+    # and then a third sweet is not what two sweet things asked for: only the way home
+    assert acceptable_commands(world.layout, intent, done_from_world(world, reached)) == [HOME]
+    assert score_world(library, world).progress < 1.0  # the library's own pair was not fetched
+    assert task_progress(world.layout, intent, world) == (1.0, 0)
 
 
 def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path):

@@ -39,7 +39,7 @@ from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
-from .intent import HOME, IntentError, acceptable_commands, apply_intent, natural_destination
+from .intent import HOME, IntentError, acceptable_commands, apply_intent, choice_specs, natural_destination
 
 METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "flat_synth", "hi_robot_no_synth")
 FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words go to the low level
@@ -148,6 +148,17 @@ def _low(domain: str, method: str = ""):
     return LowLevelRunner(str(table[domain]), threads=1)
 
 
+def task_progress(layout, intent: dict, world) -> tuple[float, int]:
+    """(TP, violations) of ``world`` for the task the words set: "that's all" ends it early but does not
+    make it complete, and of the choices the words allow ("two sweet things": any two) the one the
+    robot went for counts."""
+    scored = {"base": intent["base"], "ops": [op for op in intent["ops"] if op[0] != "finish"]}
+    result = max((score_world(apply_intent(layout, scored, [], base)[0], world)
+                  for base in choice_specs(layout, intent["base"])),
+                 key=lambda r: (r.progress, -len(r.violations)))
+    return result.progress, len(result.violations)
+
+
 def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
                 failures_dir: str | None = None) -> dict:
     """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
@@ -207,11 +218,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
         world.step(np.clip(chunk[row], lo, hi))
         row += 1
     try:
-        # TP counts the task the words set; "that's all" ends it early but does not make it complete
-        scored = {"base": intent["base"], "ops": [op for op in intent["ops"] if op[0] != "finish"]}
-        spec, _ = apply_intent(layout, scored, [])
-        result = score_world(spec, world)
-        progress, violations = result.progress, len(result.violations)
+        progress, violations = task_progress(layout, intent, world)
     except IntentError:
         progress, violations = 0.0, 0
     world.close()

@@ -15,6 +15,7 @@ labels, the hand-written test set and every prediction in evaluation (instructio
 from __future__ import annotations
 
 import collections
+import itertools
 
 from hirobot_sim.catalog import COLOR_FAMILIES
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, pick_label, place_label, plan
@@ -69,6 +70,30 @@ def base_spec(layout: Layout, base: str) -> TaskSpec:
         raise IntentError(str(e)) from None
 
 
+def choice_specs(layout: Layout, base: str) -> list[TaskSpec]:
+    """Every task a base's words allow, the library's own first. "Two sweet things" is met by any two
+    of the sweets, "something salty and something sweet" by any such pair; the library picks the first
+    on the shelf, and an oracle that knew only that one judged "pick up the Twix" wrong for "two sweet
+    things"."""
+    spec = base_spec(layout, base)
+    if layout.domain != "grocery" or not (base.startswith("sweet:") or base == "salty_and_sweet"):
+        return [spec]
+
+    def having(attr):
+        return [o.id for o in layout.objects if attr in o.kind_info.attributes]
+
+    if base == "salty_and_sweet":
+        sets = [(a, b) for a in having("salty") for b in having("sweet") if b not in having("salty")]
+    else:
+        sets = list(itertools.combinations(having("sweet"), int(base[6:])))
+    out = [spec]
+    for chosen in sets:
+        alt = _with_targets(spec, layout, {**{o: "basket" for o in chosen}, "basket": "table"})
+        if all(alt.targets != s.targets for s in out):
+            out.append(alt)
+    return out
+
+
 def _with_targets(spec: TaskSpec, layout: Layout, targets: dict) -> TaskSpec:
     return TaskSpec(spec.domain, spec.name, spec.goal, targets, [o.id for o in layout.objects if o.id not in targets])
 
@@ -107,9 +132,10 @@ def done_objects(layout: Layout, done: list[str]) -> set:
     return {o.id for o in layout.objects if pick_label(layout, o.id) in picked and o.id != held}
 
 
-def apply_intent(layout: Layout, intent: dict, done: list[str]) -> tuple[TaskSpec, bool]:
-    """(effective task, paused) after the intent's ops, given the commands already carried out."""
-    spec = base_spec(layout, intent["base"])
+def apply_intent(layout: Layout, intent: dict, done: list[str], base: TaskSpec | None = None) -> tuple[TaskSpec, bool]:
+    """(effective task, paused) after the intent's ops, given the commands already carried out;
+    ``base``: one of choice_specs (default: the library's own)."""
+    spec = base_spec(layout, intent["base"]) if base is None else base
     paused = False
     for op in intent.get("ops", []):
         name = op[0]
@@ -158,8 +184,24 @@ def next_command(layout: Layout, intent: dict, done: list[str]) -> str:
 
 def acceptable_commands(layout: Layout, intent: dict, done: list[str]) -> list[str]:
     """Commands consistent with the user's words and the state, the oracle's own choice first. When the
-    gripper is empty, picking any remaining object of the current stage is as right as the plan's order."""
-    spec, paused = apply_intent(layout, intent, done)
+    gripper is empty, picking any remaining object of the current stage is as right as the plan's order,
+    and so is the next step of any other choice the words allow (choice_specs) that the picks and puts
+    done so far fit (the library's own even when none does)."""
+    bases = choice_specs(layout, intent["base"])
+    moved = [c for c in done if c.startswith(("pick up", "put "))]
+
+    def fits(base):
+        steps = {step[0] for step in plan(layout, apply_intent(layout, intent, done, base)[0])}
+        return all(c in steps for c in moved)
+
+    ok = []
+    for base in [b for b in bases if len(bases) == 1 or fits(b)] or bases[:1]:
+        ok += [c for c in _acceptable(layout, intent, done, base) if c not in ok]
+    return ok
+
+
+def _acceptable(layout: Layout, intent: dict, done: list[str], base: TaskSpec) -> list[str]:
+    spec, paused = apply_intent(layout, intent, done, base)
     if paused:
         return [HOME]
     held = held_object(layout, done)

@@ -125,18 +125,21 @@ def test_flat_synthetic_samples_swap_the_command_for_user_words_that_lead_to_the
     assert all(words for *_, words in segments)
     from hirobot_sim.scene import sample_layout
 
-    generator = Generator(seed=0)  # the same words again, now with their conversations, to check each
-    layout, done, checked = sample_layout(ep.domain, ep.seed), [], 0
+    # the same words again, now with their conversations: each segment's words come from one under which
+    # its skill is acceptable (generic words such as "carry on" also turn up under other prompts, where
+    # they lead elsewhere: the flat VLA sees only the latest words)
+    generator = Generator(seed=0)
+    layout, done = sample_layout(ep.domain, ep.seed), []
     for start, _, words in segments:
         label = ep.labels[start]
+        leading = set()
         for _ in range(4):
             for ex in generator.moment_examples(layout, done):
                 users = [t for who, t in ex.turns if who == "user"]
-                if users[-1] in words and ex.response != "clarification":
-                    assert label in acceptable_commands(layout, ex.intent, done), (users[-1], label)
-                    checked += 1
+                if ex.response != "clarification" and label in acceptable_commands(layout, ex.intent, done):
+                    leading.add(users[-1])
+        assert set(words) <= leading, (label, set(words) - leading)
         done.append(label)
-    assert checked >= sum(len(w) for *_, w in segments)
 
     cfg = FlowVLAConfig(**TINY, segment_start_boost=0)
     texts = {}

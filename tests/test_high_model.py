@@ -47,24 +47,29 @@ def overfit_runner(model, data, path):
     return HighLevelRunner(path, "table_bussing", affordances=False), image
 
 
+def full_answer_logits(model, batch) -> torch.Tensor:
+    """(B, S, V) logits of every answer position in one pass, written out from the blockwise mask
+    (prefix bidirectional, answer causal and seeing the prefix, prefix not seeing the answer)."""
+    prefix, pmask, _ = model.embed_prefix(batch)
+    answer = batch["suffix"]
+    x = torch.cat([prefix, model.embed_answer(answer[:, :-1])], dim=1)
+    p, s = prefix.shape[1], answer.shape[1] - 1
+    mask = torch.zeros(len(answer), p + s, p + s, dtype=torch.bool)
+    mask[:, :, :p] = pmask[:, None]
+    mask[:, p:, p:] = torch.ones(s, s, dtype=torch.bool).tril()
+    for layer in model.layers:
+        x, _ = layer(x, mask[:, None])
+    return model.logits(x[:, p:])
+
+
 @pytest.mark.parametrize("scene_labels", [(), ("pick up the red bowl", "pick up the blue plate")])
 def test_cached_decoding_matches_the_full_blockwise_masked_forward_pass(scene_labels):
     model, cfg = make_model(scene_labels=scene_labels)  # with a grounding head: its scene token in the prefix
     model.eval()
     batch = collate([sample(cfg, [["user", "clean the table"]], SKILLS[0], UTTERANCES[0])])
-    prefix, pmask, _ = model.embed_prefix(batch)
-    # full pass: logits of every answer position
+    full = full_answer_logits(model, batch)
     answer = batch["suffix"]
-    x = torch.cat([prefix, model.embed_answer(answer[:, :-1])], dim=1)
-    p, s = prefix.shape[1], answer.shape[1] - 1
-    mask = torch.zeros(1, p + s, p + s, dtype=torch.bool)
-    mask[:, :, :p] = pmask[:, None]
-    mask[:, p:, p:] = torch.ones(s, s, dtype=torch.bool).tril()
-    mask[:, :p, p:] = False
-    h = x
-    for layer in model.layers:
-        h, _ = layer(h, mask[:, None])
-    full = model.logits(h[:, p:])
+    s = answer.shape[1] - 1
     # incremental: prefix once, then token by token through the KV cache
     cache, m = model.prefill(batch)
     steps = []
@@ -392,16 +397,8 @@ def test_command_loss_weight_weighs_the_command_tokens_in_either_answer_order(ut
     # by hand: per-token cross-entropy of the same (seeded, identical) model, command positions known
     model, cfg = make_model(utterance_first=utterance_first)
     model.eval()
-    prefix, pmask, _ = model.embed_prefix(batch)
-    answer = batch["suffix"]
-    x = torch.cat([prefix, model.embed_answer(answer[:, :-1])], dim=1)
-    p, s = prefix.shape[1], answer.shape[1] - 1
-    mask = torch.zeros(2, p + s, p + s, dtype=torch.bool)
-    mask[:, :, :p] = pmask[:, None]
-    mask[:, p:, p:] = torch.ones(s, s, dtype=torch.bool).tril()
-    for layer in model.layers:
-        x, _ = layer(x, mask[:, None])
-    ce = F.cross_entropy(model.logits(x[:, p:]).transpose(1, 2), answer[:, 1:], reduction="none").detach()
+    logits = full_answer_logits(model, batch)
+    ce = F.cross_entropy(logits.transpose(1, 2), batch["suffix"][:, 1:], reduction="none").detach()
     total = weight = 0.0
     for row, (command, said) in enumerate([(SKILLS[0], UTTERANCES[0]), (SKILLS[1], UTTERANCES[2])]):
         n_cmd, n_utt = len(token_ids(command)) + 1, len(token_ids(said)) + 1

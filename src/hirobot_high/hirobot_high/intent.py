@@ -15,12 +15,11 @@ labels, the hand-written test set and every prediction in evaluation (instructio
 from __future__ import annotations
 
 import collections
-import itertools
 
 from hirobot_sim.catalog import COLOR_FAMILIES
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, pick_label, place_label, plan
 from hirobot_sim.scene import Layout
-from hirobot_sim.tasks import TaskSpec, make_task
+from hirobot_sim.tasks import TaskSpec, grocery_choices, make_task
 
 HOME = "go back to home position"
 CATEGORY_WORDS = {"trash": {"trash"}, "dishes": {"dish", "utensil"}, "utensils": {"utensil"}, "dish": {"dish"}}
@@ -76,18 +75,8 @@ def choice_specs(layout: Layout, base: str) -> list[TaskSpec]:
     on the shelf, and an oracle that knew only that one judged "pick up the Twix" wrong for "two sweet
     things"."""
     spec = base_spec(layout, base)
-    if layout.domain != "grocery" or not (base.startswith("sweet:") or base == "salty_and_sweet"):
-        return [spec]
-
-    def having(attr):
-        return [o.id for o in layout.objects if attr in o.kind_info.attributes]
-
-    if base == "salty_and_sweet":
-        sets = [(a, b) for a in having("salty") for b in having("sweet") if b not in having("salty")]
-    else:
-        sets = list(itertools.combinations(having("sweet"), int(base[6:])))
     out = [spec]
-    for chosen in sets:
+    for chosen in grocery_choices(layout, base) if layout.domain == "grocery" else []:
         alt = _with_targets(spec, layout, {**{o: "basket" for o in chosen}, "basket": "table"})
         if all(alt.targets != s.targets for s in out):
             out.append(alt)

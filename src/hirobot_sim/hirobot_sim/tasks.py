@@ -6,6 +6,8 @@ A violation is a forbidden object moved (more than 3 cm, or into any container).
 
 from __future__ import annotations
 
+import functools
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +73,23 @@ def _bussing_dest(kind) -> str:
     return "trash_bin" if kind.category == "trash" else "bussing_box"
 
 
+def _having(objs, attr: str) -> list:
+    return [o for o in objs if attr in o.kind_info.attributes]
+
+
+def grocery_choices(layout: Layout, name: str) -> list[tuple[str, ...]]:
+    """Every set of object ids a grocery task's words allow (make_task takes the first on the shelf):
+    "sweet:N" any N sweets, "salty_and_sweet" a salty one and a sweet one that is not salty; other
+    tasks name exactly their objects ([] here)."""
+    having = functools.partial(_having, layout.objects)
+    if name.startswith("sweet:"):
+        return list(itertools.combinations([o.id for o in having("sweet")], int(name[6:])))
+    if name == "salty_and_sweet":
+        salty = having("salty")
+        return [(a.id, b.id) for a in salty for b in having("sweet") if b not in salty]
+    return []
+
+
 def make_task(layout: Layout, name: str) -> TaskSpec:
     """The spec of task ``name`` on this layout. Raises ValueError for an unknown or impossible task."""
     objs = layout.objects
@@ -106,8 +125,7 @@ def make_task(layout: Layout, name: str) -> TaskSpec:
         chosen = [breads[0], *fill, breads[1]]
         targets = {o.id: "cutting_board" for o in chosen}
     elif layout.domain == "grocery":
-        def having(attr):
-            return [o for o in objs if attr in o.kind_info.attributes]
+        having = functools.partial(_having, objs)
         if name.startswith("sweet:"):
             chosen, goal = having("sweet")[: int(name[6:])], f"get me {name[6:]} sweet thing{'s' if name[6:] != '1' else ''}"
         elif name == "drinks":

@@ -73,6 +73,28 @@ def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(de
     assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(obj.pos, dtype=torch.float32))
 
 
+def test_a_label_that_names_either_of_two_objects_points_at_the_one_its_gripper_took(tmp_path):
+    """'pick up one slice of bread' names both slices: each of its two segments in a sandwich demo is
+    trained toward the slice the plan took at that point (the first, then the other), found from where
+    the grip site was when the segment ended."""
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset, record_episode
+    from hirobot_sim.expert import plan
+    from hirobot_sim.scene import sample_layout
+
+    assert record_episode("sandwich", 3, tmp_path, primitive_prob=0.0)["success"]
+    ep = DemoDataset(tmp_path).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("base",), "keypoint_camera": "base", "state_dim": 14, "action_dim": 14})
+    data = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
+    layout = sample_layout("sandwich", ep.seed)
+    planned = [layout.object(s[2]).pos for s in plan(layout, ep.task) if s[0] == "pick up one slice of bread"]
+    segments = [s for s in ep.segments if s["label"] == "pick up one slice of bread"]
+    assert len(segments) == len(planned) == 2 and planned[0] != planned[1]
+    for seg, pos in zip(segments, planned):
+        sample = data[data.index.index((0, seg["start"]))]
+        assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(pos, dtype=torch.float32))
+
+
 def test_wrist_camera_samples_point_at_the_named_object_where_the_camera_saw_it(demos):
     """The wrist pixel comes from forward kinematics of the recorded joint state: in the recorded wrist
     image it lands on the object the pick names (its color), and once the gripper has closed it is gone."""

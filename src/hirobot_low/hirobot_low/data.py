@@ -33,9 +33,12 @@ def image_tensor(images: dict, cameras, size: int) -> torch.Tensor:
     return torch.from_numpy(frames).float().div_(255.0)[None]
 
 
-def skill_targets(ep) -> dict:
-    """{skill label: world xyz it is about}: the object a pick names (where it lies at the start), the
-    destination of a place. Only for the auxiliary loss; primitives and "home" have none."""
+def step_targets(ep, kinematics) -> np.ndarray:
+    """(T, 3) world xyz each control step's skill is about, NaN where none: the object a pick names
+    (where it lay at the start), the destination of a place. Only for the auxiliary losses; primitives
+    and "home" have none. Where one label names several objects (either slice of bread), a segment's
+    is the one its gripper went to: of those, the nearest to a grip site (forward kinematics of the
+    recorded state, ``kinematics`` a World of the domain) when the segment ends."""
     from hirobot_sim.expert import plan
     from hirobot_sim.scene import sample_layout
 
@@ -43,11 +46,19 @@ def skill_targets(ep) -> dict:
     seen: dict = {}
     for step in plan(layout, ep.task):
         if step[1] == "pick" and step[2] != "basket":
-            seen.setdefault(step[0], []).append(layout.object(step[2]).pos)
+            seen.setdefault(step[0], set()).add(layout.object(step[2]).pos)
         elif step[1] == "place" and step[2] != "basket":
-            seen.setdefault(step[0], []).append(layout.container(step[3]).pos)
-    # a label naming two places (two slices of bread) says nothing about where
-    return {label: np.asarray(p[0], np.float32) for label, p in seen.items() if len(set(p)) == 1}
+            seen.setdefault(step[0], set()).add(layout.container(step[3]).pos)
+    out = np.full((ep.num_steps, 3), np.nan, np.float32)
+    for seg in ep.segments:
+        places = np.array(sorted(seen.get(seg["label"], ())), np.float32).reshape(-1, 3)
+        if len(places) > 1:
+            grips = kinematics.grip_positions(ep.state[seg["end"] - 1:seg["end"]])[0]   # (N_arms, 3)
+            gaps = np.linalg.norm(places[:, None, :2] - grips[None, :, :2], axis=-1).min(1)
+            places = places[np.argmin(gaps)][None]
+        if len(places):
+            out[seg["start"]:seg["end"]] = places[0]
+    return out
 
 
 class ChunkSamples(torch.utils.data.Dataset):
@@ -65,7 +76,7 @@ class ChunkSamples(torch.utils.data.Dataset):
         self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
         self.words = []  # per episode: [(start, end, [texts])]
         self.wrist_poses = []  # per episode: [(positions (F, 3), rotations (F, 3, 3), fovy)] per wrist keypoint camera
-        kinematics = None
+        kinematics = None  # a World of the domain, for forward kinematics: the robot is the same in every layout
         for e, ep in enumerate(episodes):
             missing = [c for c in cfg.cameras if c not in ep.images]
             if missing:
@@ -78,12 +89,12 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.states.append(ep.state[:, : cfg.state_dim].astype(np.float32))
             self.actions.append(ep.action.astype(np.float32))
             self.labels.append(ep.labels)
-            self.targets.append(skill_targets(ep))
+            if kinematics is None:
+                from hirobot_sim.world import World
+                kinematics = World(ep.domain, ep.seed, render=False)
+            self.targets.append(step_targets(ep, kinematics))
             self.words.append(words(ep) if words is not None else [])
             if cfg.wrist_keypoint_cameras:
-                if kinematics is None:
-                    from hirobot_sim.world import World
-                    kinematics = World(ep.domain, ep.seed, render=False)  # the robot is the same in every layout
                 frame_states = ep.state[np.minimum(np.arange(len(self.images[-1])) * IMAGE_EVERY, ep.num_steps - 1)]
                 self.wrist_poses.append([kinematics.camera_poses(frame_states, c) for c in cfg.wrist_keypoint_cameras])
             self.index += [(e, k) for k in range(ep.num_steps)]
@@ -127,7 +138,8 @@ class ChunkSamples(torch.utils.data.Dataset):
         chunk = np.concatenate([acts[k:end], np.repeat(acts[end - 1:end], self.cfg.horizon - (end - k), axis=0)])
         valid = np.arange(self.cfg.horizon) < end - k
         frame = min(k // IMAGE_EVERY, len(self.images[e]) - 1)
-        xyz = self.targets[e].get(self.labels[e][k])
+        xyz = self.targets[e][k]
+        xyz = None if np.isnan(xyz[0]) else xyz
         state = self.states[e][k]
         wrist = {}
         if self.cfg.wrist_keypoint_cameras:

@@ -106,23 +106,37 @@ class World:
     def position(self, name: str) -> np.ndarray:
         return self.data.xpos[self.body[name]] if name in self.body else self.data.xpos[self.model.body(name).id]
 
-    def camera_poses(self, states: np.ndarray, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
-        """Where a camera was at each joint state (T, S) in ``state``'s layout, by forward kinematics
-        (a wrist camera moves with its arm): positions (T, 3), rotations (T, 3, 3) with MuJoCo's
-        columns (image right, image up, backward), and its fovy. The world's own state is kept."""
-        cam = self.model.camera(camera).id
+    def _posed(self, states: np.ndarray):
+        """Poses the robot at each joint state (T, S) in ``state``'s layout by forward kinematics, one per
+        iteration; the world's own state is restored after."""
         qpos = self.data.qpos.copy()
-        pos, rot = np.empty((len(states), 3)), np.empty((len(states), 3, 3))
-        for t, s in enumerate(np.asarray(states, float)):
-            for k in range(len(self.arms)):
-                self.data.qpos[self.arm_qpos[k]] = s[arm_joint_dims(k)]
-            if self.layout.mobile:
-                self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[base_dims(len(self.arms))]
+        try:
+            for s in np.asarray(states, float):
+                for k in range(len(self.arms)):
+                    self.data.qpos[self.arm_qpos[k]] = s[arm_joint_dims(k)]
+                if self.layout.mobile:
+                    self.data.qpos[self.base_qpos:self.base_qpos + 3] = s[base_dims(len(self.arms))]
+                self._camera_kinematics()
+                yield
+        finally:
+            self.data.qpos[:] = qpos
             self._camera_kinematics()
+
+    def camera_poses(self, states: np.ndarray, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """Where a camera was at each joint state (T, S) (a wrist camera moves with its arm): positions
+        (T, 3), rotations (T, 3, 3) with MuJoCo's columns (image right, image up, backward), and its fovy."""
+        cam = self.model.camera(camera).id
+        pos, rot = np.empty((len(states), 3)), np.empty((len(states), 3, 3))
+        for t, _ in enumerate(self._posed(states)):
             pos[t], rot[t] = self.data.cam_xpos[cam], self.data.cam_xmat[cam].reshape(3, 3)
-        self.data.qpos[:] = qpos
-        self._camera_kinematics()
         return pos, rot, float(self.model.cam_fovy[cam])
+
+    def grip_positions(self, states: np.ndarray) -> np.ndarray:
+        """Where each arm's grip site was at each joint state (T, S): (T, N_arms, 3)."""
+        out = np.empty((len(states), len(self.arms), 3))
+        for t, _ in enumerate(self._posed(states)):
+            out[t] = [self.data.site_xpos[self.grip_site[k]] for k in range(len(self.arms))]
+        return out
 
     def _camera_kinematics(self) -> None:
         """Body and camera poses from qpos: cameras are posed by mj_camlight, not mj_kinematics."""

@@ -95,6 +95,39 @@ def test_a_label_that_names_either_of_two_objects_points_at_the_one_its_gripper_
         assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(pos, dtype=torch.float32))
 
 
+def test_posed_grounding_samples_teach_where_the_named_object_is_and_no_actions(demos):
+    """Grounding-only samples: a training layout with the arm posed as in a demo state, a pick command
+    whose target is that object (also in the wrist camera, where it is in view), and no action
+    supervision: the flow loss of a batch of them is zero while the grounding losses are not."""
+    from hirobot_low.data import ChunkSamples, Mixed, PosedGroundingSamples
+    from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.expert import pick_label
+    from hirobot_sim.scene import fixed_camera, project_to_camera, sample_layout
+
+    ep = DemoDataset(demos).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("front", "wrist"), "keypoint_camera": "front",
+                           "wrist_keypoint_cameras": ("wrist",)})
+    demo = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
+    posed = PosedGroundingSamples("table_bussing", [1, 2], ep.state[::100], cfg,
+                                  lambda labels: {lab: torch.ones(384) for lab in labels}, n=6)
+    assert len(posed) == 6
+    layouts = {s: sample_layout("table_bussing", s) for s in (1, 2)}
+    for i in range(len(posed)):
+        sample = posed[i]
+        assert not sample["action_valid"].any() and sample["images"].shape == (2, 3, 32, 32)
+        where = [o.pos for lay in layouts.values() for o in lay.objects if pick_label(lay, o.id) == posed.labels[i]]
+        assert any(np.allclose(sample["target_xyz"].numpy(), p, atol=0.01) for p in where)
+        expected = project_to_camera(fixed_camera("table_bussing", "front"), sample["target_xyz"].numpy())
+        assert torch.allclose(sample["target_pixel"], torch.tensor(expected, dtype=torch.float32))
+        assert sample["state"][6] == 0.0  # the gripper open, as at the start of a pick
+    batch = torch.utils.data.default_collate([posed[i] for i in range(len(posed))])
+    _, info = FlowVLA(cfg)(batch)
+    assert info["loss"] == 0.0 and info["target_loss"] > 0.0 and info["keypoint_loss"] > 0.0
+    mixed = Mixed(demo, posed, share=0.25)
+    assert len(mixed) == len(demo) + round(len(demo) / 3)
+    assert torch.equal(mixed[len(demo)]["images"], posed[0]["images"])
+
+
 def test_wrist_camera_samples_point_at_the_named_object_where_the_camera_saw_it(demos):
     """The wrist pixel comes from forward kinematics of the recorded joint state: in the recorded wrist
     image it lands on the object the pick names (its color), and once the gripper has closed it is gone."""

@@ -7,11 +7,13 @@ invalid) past the episode's end.
 
 from __future__ import annotations
 
+import collections
+
 import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import ARM_JOINTS, fixed_camera, gripper_dims, project_point, project_to_camera
+from hirobot_sim.scene import ARM_JOINTS, arm_joint_dims, fixed_camera, gripper_dims, project_point, project_to_camera
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -74,6 +76,7 @@ class ChunkSamples(torch.utils.data.Dataset):
         self.keypoint_camera = None
         self.words_share, self.rng = words_share, np.random.default_rng(seed)
         self.images, self.states, self.actions, self.labels, self.targets, self.index = [], [], [], [], [], []
+        self.seeds = []  # per episode: its layout
         self.words = []  # per episode: [(start, end, [texts])]
         self.wrist_poses = []  # per episode: [(positions (F, 3), rotations (F, 3, 3), fovy)] per wrist keypoint camera
         kinematics = None  # a World of the domain, for forward kinematics: the robot is the same in every layout
@@ -89,6 +92,7 @@ class ChunkSamples(torch.utils.data.Dataset):
             self.states.append(ep.state[:, : cfg.state_dim].astype(np.float32))
             self.actions.append(ep.action.astype(np.float32))
             self.labels.append(ep.labels)
+            self.seeds.append(ep.seed)
             if kinematics is None:
                 from hirobot_sim.world import World
                 kinematics = World(ep.domain, ep.seed, render=False)
@@ -141,29 +145,105 @@ class ChunkSamples(torch.utils.data.Dataset):
         xyz = self.targets[e][k]
         xyz = None if np.isnan(xyz[0]) else xyz
         state = self.states[e][k]
-        wrist = {}
-        if self.cfg.wrist_keypoint_cameras:
-            # a pick's object is only where it lay until the gripper closes on it
-            grasping = self.labels[e][k].startswith("pick") and \
-                bool((state[gripper_dims(len(state) // (ARM_JOINTS + 1))] > 0.5).any())
-            pixels = [project_point(pos[frame], rot[frame], fovy, xyz) if xyz is not None and not grasping else None
-                      for pos, rot, fovy in self.wrist_poses[e]]
-            ok = [p is not None and bool(np.all(np.abs(p) < 1.0)) for p in pixels]
-            wrist = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(pixels, ok)]),
-                                                 dtype=torch.float32),
-                     "wrist_pixel_valid": torch.tensor(ok)}
-        if xyz is not None and len(state) >= 17:  # mobile base: the point in the base's frame
-            bx, by, yaw = state[14:17]
-            dx, dy = xyz[0] - bx, xyz[1] - by
-            xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
-        pixel = project_to_camera(self.keypoint_camera, xyz) if xyz is not None and self.keypoint_camera else None
-        pixel_ok = pixel is not None and bool(np.all(np.abs(pixel) < 1.0))
-        return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),
-                "target_valid": torch.tensor(xyz is not None),
-                "target_pixel": torch.tensor(pixel if pixel_ok else np.zeros(2), dtype=torch.float32),
-                "target_pixel_valid": torch.tensor(pixel_ok),
+        # a pick's object is only where it lay until the gripper closes on it
+        grasping = self.labels[e][k].startswith("pick") and \
+            bool((state[gripper_dims(len(state) // (ARM_JOINTS + 1))] > 0.5).any())
+        wrist = [project_point(pos[frame], rot[frame], fovy, xyz) if xyz is not None and not grasping else None
+                 for pos, rot, fovy in self.wrist_poses[e]] if self.cfg.wrist_keypoint_cameras else None
+        return {**target_fields(xyz, state, self.keypoint_camera, wrist),
                 "images": torch.from_numpy(self.images[e][frame]).float().div_(255.0),
                 "text": self.text_table[self.command_text(e, k)],
-                "state": torch.from_numpy(self.states[e][k]),
+                "state": torch.from_numpy(state),
                 "actions": torch.from_numpy(chunk),
-                "action_valid": torch.from_numpy(valid), **wrist}
+                "action_valid": torch.from_numpy(valid)}
+
+
+def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | None) -> dict:
+    """The auxiliary losses' fields of a sample (FlowVLA's docstring) from the world point its command is
+    about (None: none), the joint state, the keypoint camera and the point's pixel in each wrist
+    keypoint camera (None: no wrist loss)."""
+    out = {}
+    if wrist_pixels is not None:
+        ok = [p is not None and bool(np.all(np.abs(p) < 1.0)) for p in wrist_pixels]
+        out = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(wrist_pixels, ok)]),
+                                           dtype=torch.float32),
+               "wrist_pixel_valid": torch.tensor(ok)}
+    if xyz is not None and len(state) >= 17:  # mobile base: the point in the base's frame
+        bx, by, yaw = state[14:17]
+        dx, dy = xyz[0] - bx, xyz[1] - by
+        xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
+    pixel = project_to_camera(keypoint_camera, xyz) if xyz is not None and keypoint_camera else None
+    pixel_ok = pixel is not None and bool(np.all(np.abs(pixel) < 1.0))
+    return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),
+            "target_valid": torch.tensor(xyz is not None),
+            "target_pixel": torch.tensor(pixel if pixel_ok else np.zeros(2), dtype=torch.float32),
+            "target_pixel_valid": torch.tensor(pixel_ok), **out}
+
+
+class PosedGroundingSamples(torch.utils.data.Dataset):
+    """Grounding-only samples: a training layout rendered with the arms posed as the demos had them at
+    some other moment (grippers open), and the pick command of one of its objects. No actions (all
+    invalid): only the target, keypoint and wrist keypoint losses learn from them. In the closed loop a
+    command often comes with the arm where no demo began that skill, and there the target head was
+    off by 5.6 cm median against 3.2 cm for the same moment with the arm moved home (README)."""
+
+    def __init__(self, domain: str, seeds, states: np.ndarray, cfg: FlowVLAConfig, text_table, n: int, seed: int = 0):
+        """``states``: (N, S) joint states to pose the robot in (demo states); ``text_table`` as ChunkSamples'."""
+        from hirobot_sim.expert import pick_label
+        from hirobot_sim.world import World
+
+        rng = np.random.default_rng(seed)
+        self.cfg = cfg
+        self.keypoint_camera = fixed_camera(domain, cfg.keypoint_camera) if cfg.keypoint_camera else None
+        self.images, self.states, self.labels, self.targets, self.wrist = [], [], [], [], []
+        seeds = list(seeds)
+        per_world = max(1, n // len(seeds))
+        while len(self.images) < n:
+            world = World(domain, int(rng.choice(seeds)))
+            # a label names one object (not "one slice of bread", which names two)
+            named = collections.Counter(pick_label(world.layout, o.id) for o in world.layout.objects)
+            objects = [o for o in world.layout.objects if named[pick_label(world.layout, o.id)] == 1]
+            for _ in range(min(per_world, n - len(self.images))):
+                state = states[rng.integers(len(states))].copy()
+                state[gripper_dims(len(world.arms))] = 0.0
+                if world.layout.mobile:
+                    world.set_base_pose(*state[14:17])
+                for k in range(len(world.arms)):
+                    world.set_arm_configuration(k, state[arm_joint_dims(k)])
+                obj = objects[rng.integers(len(objects))]
+                xyz = np.asarray(world.position(obj.id), np.float32)
+                self.images.append(np.stack([resize_frames(world.render(c)[None], cfg.image_size)[0] for c in cfg.cameras]))
+                self.states.append(state.astype(np.float32))
+                self.labels.append(pick_label(world.layout, obj.id))
+                self.targets.append(xyz)
+                poses = [world.camera_poses(state[None], c) for c in cfg.wrist_keypoint_cameras]
+                self.wrist.append([project_point(pos[0], rot[0], fovy, xyz) for pos, rot, fovy in poses])
+            world.close()
+        self.text_table = text_table(sorted(set(self.labels))) if callable(text_table) else text_table
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, i: int) -> dict:
+        h, a = self.cfg.horizon, self.cfg.action_dim
+        return {**target_fields(self.targets[i], self.states[i], self.keypoint_camera,
+                                self.wrist[i] if self.cfg.wrist_keypoint_cameras else None),
+                "images": torch.from_numpy(self.images[i]).float().div_(255.0),
+                "text": self.text_table[self.labels[i]],
+                "state": torch.from_numpy(self.states[i]),
+                "actions": torch.zeros(h, a),
+                "action_valid": torch.zeros(h, dtype=torch.bool)}
+
+
+class Mixed(torch.utils.data.Dataset):
+    """``main`` with ``extra`` making up ``share`` of the samples drawn uniformly (``extra`` repeats)."""
+
+    def __init__(self, main, extra, share: float):
+        self.main, self.extra = main, extra
+        self.n_extra = int(round(len(main) * share / (1.0 - share)))
+
+    def __len__(self) -> int:
+        return len(self.main) + self.n_extra
+
+    def __getitem__(self, i: int) -> dict:
+        return self.main[i] if i < len(self.main) else self.extra[(i - len(self.main)) % len(self.extra)]

@@ -18,6 +18,7 @@ import json
 import pathlib
 import sys
 
+import numpy as np
 import torch
 
 from hirobot_common.checkpoint import warm_start
@@ -27,7 +28,7 @@ from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, fixed_came
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
-from .data import ChunkSamples
+from .data import ChunkSamples, Mixed, PosedGroundingSamples
 from .modeling_flow_vla import FlowVLA
 
 # the table's shoulder camera looks past the arm, which hides objects; the low level uses the front one
@@ -90,6 +91,10 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     ap.add_argument("--log-every", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=1000)
     ap.add_argument("--init", help="start from this checkpoint's weights (layers it lacks keep their init)")
+    ap.add_argument("--posed-grounding", type=int, default=0, metavar="N",
+                    help="also N grounding-only samples: training layouts with the arms posed as in other demo "
+                         "moments (data.PosedGroundingSamples); 0: none")
+    ap.add_argument("--posed-share", type=float, default=0.25, help="their share of the samples drawn")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch default)")
     args = ap.parse_args(argv)
@@ -124,6 +129,10 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
                         words=words, words_share=words_share, seed=args.seed + rank)
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
+    if args.posed_grounding:
+        posed = PosedGroundingSamples(args.domain, sorted(set(data.seeds)), np.concatenate(data.states), cfg,
+                                      embed_labels, args.posed_grounding, seed=args.seed + rank)
+        data = Mixed(data, posed, args.posed_share)
     if args.init and not (out / "train_state.pt").is_file():
         new = init_from(model, cfg, args.init, args.domain)
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
@@ -132,9 +141,10 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
         print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "
               f"{world} process(es)", file=sys.stderr)
 
+    skills = sorted({lab for labels in (data.main if args.posed_grounding else data).labels for lab in labels})
+
     def save(ema, step):
-        save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n,
-                                         "skills": sorted({lab for labels in data.labels for lab in labels}),
+        save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n, "skills": skills,
                                          "synthetic_words_share": words_share})
 
     train(model, data, cfg, out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import ARM_JOINTS, arm_joint_dims, fixed_camera, gripper_dims, project_point, project_to_camera
+from hirobot_sim.scene import (ARM_JOINTS, arm_joint_dims, base_dims, fixed_camera, gripper_dims, project_point,
+                               project_to_camera)
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -207,7 +208,7 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
                 state = states[rng.integers(len(states))].copy()
                 state[gripper_dims(len(world.arms))] = 0.0
                 if world.layout.mobile:
-                    world.set_base_pose(*state[14:17])
+                    world.set_base_pose(*state[base_dims(len(world.arms))])
                 for k in range(len(world.arms)):
                     world.set_arm_configuration(k, state[arm_joint_dims(k)])
                 obj = objects[rng.integers(len(objects))]

@@ -127,6 +127,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     words_share = words_share if words else 0.0
     data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels,  # one full episode in memory at a time
                         words=words, words_share=words_share, seed=args.seed + rank)
+    skills = sorted({lab for labels in data.labels for lab in labels})
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.posed_grounding:
@@ -140,8 +141,6 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
         params = sum(p.numel() for p in model.parameters())
         print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "
               f"{world} process(es)", file=sys.stderr)
-
-    skills = sorted({lab for labels in (data.main if args.posed_grounding else data).labels for lab in labels})
 
     def save(ema, step):
         save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n, "skills": skills,

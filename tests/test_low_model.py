@@ -184,3 +184,21 @@ def test_sentence_encoder_loads_shipped_weights_and_knows_paraphrases():
     sim = v @ v.T
     assert sim[0, 1] > sim[0, 2] + 0.2             # a paraphrase is closer than another skill
     assert abs(sim[3, 4].item() - 0.755) < 0.03     # the published all-MiniLM-L6-v2 similarity of this pair
+
+
+def test_a_heading_enters_the_state_as_cos_sin_so_a_full_turn_changes_nothing():
+    mobile = dict(SMALL, action_dim=16, state_dim=17, cameras=("base", "left_wrist", "right_wrist"))
+    noise = torch.randn(3, SMALL["horizon"], 16)
+    turned = lambda b, by: dict(b, state=torch.cat([b["state"][:, :16], b["state"][:, 16:] + by], dim=1))
+    cfg = FlowVLAConfig(heading_state_dims=(16,), **mobile)
+    model = FlowVLA(cfg).eval()
+    b = batch(cfg)
+    chunk = model.predict_action_chunk(b, noise)
+    assert torch.allclose(model.predict_action_chunk(turned(b, 2 * torch.pi), noise), chunk, atol=1e-4)
+    assert not torch.allclose(model.predict_action_chunk(turned(b, 0.5), noise), chunk, atol=1e-3)  # still seen
+    # the raw angle, as before: a full turn is another state
+    plain = FlowVLA(FlowVLAConfig(**mobile)).eval()
+    assert not torch.allclose(plain.predict_action_chunk(turned(b, 2 * torch.pi), noise),
+                              plain.predict_action_chunk(b, noise), atol=1e-3)
+    with pytest.raises(ValueError, match="heading_state_dims"):
+        FlowVLAConfig(heading_state_dims=(17,), **mobile)

@@ -11,7 +11,7 @@ import pytest
 
 from hirobot_high import pgen
 from hirobot_high.data import domain_skills
-from hirobot_high.intent import acceptable_commands, apply_intent, next_command, remaining_steps
+from hirobot_high.intent import acceptable_commands, apply_intent, next_command, remaining_steps, select
 from hirobot_high.pgen import SCENARIOS, Generator
 from hirobot_sim.scene import DOMAINS, sample_layout
 
@@ -116,6 +116,31 @@ def test_a_second_interjection_is_read_on_top_of_the_first():
     both = {"base": "only_trash", "ops": [["correct_held"], ["finish"]]}
     assert acceptable_commands(layout, both, held) == ["put the bowl in the bussing box"]
     assert acceptable_commands(layout, both, held + ["put the bowl in the bussing box"]) == ["go back to home position"]
+
+
+def test_training_negatives_lean_on_the_object_the_plan_takes_next():
+    """"Don't touch X" is hard when X is what the robot would pick next: training names that object in
+    over half its negatives, where a uniform draw (evaluation's, unchanged) names it in 1 / len(left)."""
+    from hirobot_sim.expert import pick_label
+
+    def hard_share(evaluation):
+        hard = total = 0
+        for layout, done, examples in walk(Generator(seed=5), "table_bussing", seeds=range(40), evaluation=evaluation):
+            for ex in examples:
+                if ex.scenario != "negative_task" or ex.response != "confirmation" or ex.follows:
+                    continue
+                prior = dict(ex.intent, ops=ex.intent["ops"][:-1])
+                picks = [s for s in remaining_steps(layout, apply_intent(layout, prior, done)[0], done)
+                         if s.startswith("pick up")]
+                if len(picks) < 2:  # only one left: any choice is the next one
+                    continue
+                total += 1
+                hard += picks[0] in {pick_label(layout, o) for o in select(layout, ex.intent["ops"][-1][1])}
+        assert total > 20
+        return hard / total
+
+    train, held = hard_share(False), hard_share(True)
+    assert train > 0.55 and train > held + 0.15, (train, held)  # measured 0.67 vs 0.42
 
 
 def test_held_out_families_never_reach_training():

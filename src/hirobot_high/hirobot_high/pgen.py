@@ -249,6 +249,7 @@ GOES_ON = ("negative_task", "addition", "continue", "unclear", "specific_constra
 # then "that's all") and each is read as what it says (trained on single interjections, the VLM took
 # "leave the rest" after "that's not trash" for "continue")
 FOLLOW_UP_SHARE = 0.3
+NEGATIVE_NEXT_SHARE = 0.5  # how often a training "don't touch X" names the object the plan would take next
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
 
 
@@ -406,7 +407,12 @@ class Generator:
         left = self._remaining_targets(layout, intent, done)
         if not left:
             return None
-        obj = self.rng.choice(left)
+        # Training leans on the hard case, the object the plan takes next (its label moves on to another);
+        # evaluation draws as before, so the held-out synthetic set is unchanged.
+        if not evaluation and self.rng.random() < NEGATIVE_NEXT_SHARE:
+            obj = left[0]
+        else:
+            obj = self.rng.choice(left)
         thing = _thing(layout, obj, self.rng, evaluation)
         fam, words = self._say(NEGATIVE, evaluation, thing=thing)
         return None, words, _op(intent, "without", thing), "negative_task", "confirmation", f"Ok, I'll leave the {thing}.", fam

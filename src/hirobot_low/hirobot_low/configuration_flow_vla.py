@@ -19,6 +19,10 @@ class FlowVLAConfig:
       relative_action_dims: action dims predicted as an offset from the same entry of the current state
         (arm joints: the chunk's targets stay near where the arm is, so errors are small in radians);
         the others (grippers, base velocities) are absolute.
+      heading_state_dims: state entries that are angles about the vertical (the mobile base's yaw, an
+        unwrapped hinge angle): the state token gets their (cos, sin), which stay continuous where the
+        angle wraps, in place of the normalized value (measured: turning to the table at -pi, the
+        grocery policy overshot past the demos' range of the raw angle and stalled or spun on).
     Architecture
       d_model, n_heads, ff_mult: transformer width, heads, MLP expansion.
       prefix_layers: layers of the bidirectional prefix transformer (images, command, state).
@@ -71,6 +75,7 @@ class FlowVLAConfig:
     max_action_dim: int = 16
     horizon: int = 50
     relative_action_dims: tuple = ()
+    heading_state_dims: tuple = ()
     # Architecture
     d_model: int = 128
     n_heads: int = 4
@@ -106,8 +111,13 @@ class FlowVLAConfig:
         self.betas = tuple(self.betas)
         self.relative_action_dims = tuple(int(i) for i in self.relative_action_dims)
         self.wrist_keypoint_cameras = tuple(self.wrist_keypoint_cameras)
+        self.heading_state_dims = tuple(int(i) for i in self.heading_state_dims)
         if any(not 0 <= i < min(self.action_dim, self.state_dim) for i in self.relative_action_dims):
             raise ValueError(f"relative_action_dims {self.relative_action_dims} must index both action and state")
+        if any(not 0 <= i < self.state_dim for i in self.heading_state_dims) or \
+                set(self.heading_state_dims) & set(self.relative_action_dims):
+            raise ValueError(f"heading_state_dims {self.heading_state_dims} must index the state, "
+                             "outside relative_action_dims")
         if self.keypoint_camera and (self.keypoint_camera not in self.cameras or not self.keypoints):
             raise ValueError(f"keypoint_camera {self.keypoint_camera!r} must be one of cameras {self.cameras} and keypoints > 0")
         if any(c not in self.cameras or c == self.keypoint_camera for c in self.wrist_keypoint_cameras) or \

@@ -173,6 +173,9 @@ class FlowVLA(nn.Module):
         self.image_encoder = ImageEncoder(cfg)
         self.text_proj = nn.Linear(cfg.text_dim, cfg.text_tokens * d)
         self.state_proj = nn.Linear(2 * cfg.max_state_dim, d)       # values and their mask
+        self.heading = list(cfg.heading_state_dims)
+        if self.heading:                                            # their (cos, sin), in place of the value
+            self.heading_proj = nn.Linear(2 * len(self.heading), d)
         self.prefix_type = nn.Parameter(torch.randn(3, d) * 0.02)  # image / text / state token types
         self.prefix = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.prefix_layers))
         self.prefix_norm = nn.LayerNorm(d)
@@ -240,10 +243,7 @@ class FlowVLA(nn.Module):
         img, keypoint_logits = self.image_encoder(images, txt.mean(1))
         img = img + self.prefix_type[0]
         txt = txt + self.prefix_type[1]
-        state = (batch["state"] - self.state_mean) / self.state_std
-        state_mask = torch.ones_like(state)
-        st = self.state_proj(torch.cat([self._pad(state, self.cfg.max_state_dim),
-                                        self._pad(state_mask, self.cfg.max_state_dim)], dim=-1))
+        st = self.state_token(batch["state"])
         x = torch.cat([img, txt, (st + self.prefix_type[2])[:, None]], dim=1)  # (B, P, D)
         for block in self.prefix:
             x = block(x)
@@ -254,6 +254,22 @@ class FlowVLA(nn.Module):
         goal = self.goal_proj(where.detach()) if self.cfg.goal_conditioning else torch.zeros_like(x[:, 0])
         cache = PrefixCache([blk.attn.keys_values(blk.norm1(x)) for blk in self.expert], goal)
         return (cache, x, keypoint_logits, where) if with_tokens else cache
+
+    def state_token(self, raw: torch.Tensor) -> torch.Tensor:
+        """(B, state_dim) raw joint state -> (B, D): normalized values and their mask; headings enter as
+        (cos, sin) through their own projection, their slots left empty."""
+        state = (raw - self.state_mean) / self.state_std
+        state_mask = torch.ones_like(state)
+        if self.heading:
+            state, state_mask = state.clone(), state_mask.clone()
+            state[:, self.heading] = 0.0
+            state_mask[:, self.heading] = 0.0
+        st = self.state_proj(torch.cat([self._pad(state, self.cfg.max_state_dim),
+                                        self._pad(state_mask, self.cfg.max_state_dim)], dim=-1))
+        if self.heading:
+            angle = raw[:, self.heading]
+            st = st + self.heading_proj(torch.cat([angle.cos(), angle.sin()], dim=-1))
+        return st
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: PrefixCache) -> torch.Tensor:
         """x_t (B, H, A_max) noisy normalized actions, t (B,) -> predicted velocity (B, H, A_max)."""

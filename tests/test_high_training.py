@@ -171,3 +171,20 @@ def test_synthetic_ia_reports_follow_ups_and_words_answered_earlier_apart(demos)
     per = report["per_scenario"]
     right = sum(per[s] * report["per_scenario_n"][s] for s in per)
     assert abs(right - report["ia"] * report["n"]) < 0.01 * report["n"]
+    replies = report["replies"]
+    assert replies["none"]["n"] > 0 and {"confirmation", "clarification"} <= set(replies)
+    assert sum(r["n"] for r in replies.values()) == report["n"]
+
+
+def test_replies_are_scored_on_their_words():
+    from hirobot_high.evaluate import reply_scores
+
+    rows = [{"response": "confirmation", "utterance": "Ok, I'll leave the bowl.", "reply": "Ok, I'll leave the bowl."},
+            {"response": "error_handling", "utterance": "Sorry, the spoon",
+             "reply": "Sorry, the spoon is not trash. I'll put it in the bussing box."},
+            {"response": "none", "utterance": "", "reply": ""},
+            {"response": "none", "utterance": "Ok.", "reply": ""}]
+    scores = reply_scores(rows)
+    assert scores["confirmation"] == {"n": 1, "exact": 1.0, "word_f1": 1.0}
+    assert scores["error_handling"]["exact"] == 0.0 and 0.3 < scores["error_handling"]["word_f1"] < 0.5  # 2 * 3 shared / (3 + 14) words
+    assert scores["none"] == {"n": 2, "spoke": 0.5}

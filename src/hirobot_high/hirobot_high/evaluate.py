@@ -19,6 +19,7 @@ import argparse
 import collections
 import json
 import pathlib
+import re
 import sys
 
 import numpy as np
@@ -49,6 +50,29 @@ def frame_in(ep, segment) -> int:
     return min((lo + hi) // 2 // 5, len(ep.image_steps) - 1)
 
 
+def _words(text: str) -> list[str]:
+    return re.sub(r"[^a-z0-9' ]", " ", text.lower().replace("'", " '")).split()
+
+
+def reply_scores(rows: list) -> dict:
+    """How the robot's utterances match p_gen's replies, per response type: exact (same words,
+    case and punctuation aside) and word F1 where one was due; where none was, how often it spoke."""
+    out = {}
+    for kind in sorted({r["response"] for r in rows}):
+        group = [r for r in rows if r["response"] == kind]
+        if kind == "none":
+            out[kind] = {"n": len(group), "spoke": round(float(np.mean([bool(r["utterance"]) for r in group])), 3)}
+            continue
+        exact, f1 = [], []
+        for r in group:
+            said, due = _words(r["utterance"]), _words(r["reply"])
+            common = sum((collections.Counter(said) & collections.Counter(due)).values())
+            exact.append(said == due)
+            f1.append(2 * common / (len(said) + len(due)) if said or due else 1.0)
+        out[kind] = {"n": len(group), "exact": round(float(np.mean(exact)), 3), "word_f1": round(float(np.mean(f1)), 3)}
+    return out
+
+
 def _tally(rows: list) -> dict:
     per = collections.defaultdict(lambda: [0, 0])
     for r in rows:
@@ -77,8 +101,8 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
             rows.append({"scenario": ex.scenario, "follows": ex.follows, "since": ex.since,
                          "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
-                         "episode": ep.name, "frame": ex.frame})
-    return {**_tally(rows), "failures": [r for r in rows if not r["correct"]][:20]}
+                         "response": ex.response, "reply": ex.utterance, "episode": ep.name, "frame": ex.frame})
+    return {**_tally(rows), "replies": reply_scores(rows), "failures": [r for r in rows if not r["correct"]][:20]}
 
 
 def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
@@ -169,6 +193,7 @@ def main(argv=None) -> int:
             print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}  "
                   f"follow-ups {r['follow_up']} (n={r['follow_up_n']})  "
                   f"answered earlier {r['answered_earlier']} (n={r['answered_earlier_n']})", file=sys.stderr)
+        print(f"{domain:14s} replies      {report[domain]['synthetic']['replies']}", file=sys.stderr)
         model = getattr(policy, "model", None)
         if getattr(model, "scene_head", None) is not None:
             report[domain]["grounding"] = evaluate_grounding(lambda x: model.scene_logits(model.see(x)[1]),

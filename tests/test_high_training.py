@@ -55,7 +55,7 @@ def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
 
     ep = DemoDataset(demos).episode(0)
     after_pick = {"continued": 0, "put": 0}
-    for ex in build_examples([ep], Generator(seed=1), seed=1, per_segment=4):
+    for ex in build_examples([ep], Generator(seed=1), seed=1, per_segment=8):
         commands = [text for who, text in ex.turns if who == "command"]
         if ex.response == "none" and commands and commands[-1].startswith("pick up"):
             assert ex.command in ex.acceptable
@@ -65,6 +65,34 @@ def test_a_pick_in_the_history_is_as_often_still_under_way_as_done(demos):
             elif ex.command.startswith("put "):
                 after_pick["put"] += 1
     assert min(after_pick.values()) >= 3, after_pick
+
+
+def test_training_histories_hold_missed_picks_and_the_labels_follow_the_state(demos):
+    """The closed loop's history holds picks that missed: some training conversations do too (a pick,
+    maybe its put, of an object the frame still shows), labelled by the state; evaluation's never."""
+    import collections
+
+    from hirobot_high.data import build_examples
+    from hirobot_high.intent import acceptable_commands
+    from hirobot_high.pgen import Generator
+    from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.scene import sample_layout
+
+    ep = DemoDataset(demos).episode(0)
+    layout = sample_layout(ep.domain, ep.seed)
+
+    def missed(ex):  # picks and puts in the history beyond those done (and the one under way, last)
+        issued = collections.Counter(text for who, text in ex.turns if who == "command" and text != "go back to home position")
+        return issued - collections.Counter(ex.done + [ex.command])
+
+    train = build_examples([ep], Generator(seed=2), seed=2, per_segment=4)
+    with_miss = [ex for ex in train if missed(ex)]
+    assert 0.1 * len(train) < len(with_miss) < 0.4 * len(train)
+    for ex in with_miss:
+        assert ex.acceptable == acceptable_commands(layout, ex.intent, ex.done)
+        assert all(c.startswith(("pick up", "put ")) for c in missed(ex))
+        assert not set(missed(ex)) & set(ex.done)  # the missed object is still there
+    assert not any(missed(ex) for ex in build_examples([ep], Generator(seed=2), evaluation=True, seed=2, per_segment=4))
 
 
 def test_a_skill_is_done_from_the_step_the_scorer_counts_it_in_every_domain():

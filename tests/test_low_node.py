@@ -145,6 +145,11 @@ def test_runner_continues_the_chunk_under_way_only_for_the_same_command():
         a, _ = runner.chunk(images, state, command, noise=noises[0], executed=executed)
         b, _ = fresh.chunk(images, state, command, noise=noises[0])
         assert np.array_equal(a, b)
+    # a drive stays fresh under its own command too (policy.FRESH_COMMANDS)
+    drive = "go to the table"
+    runner.chunk(images, state, drive)
+    a, _ = runner.chunk(images, state, drive, noise=noises[0], executed=5)
+    assert np.array_equal(a, fresh.chunk(images, state, drive, noise=noises[0])[0])
 
 
 def test_closed_loop_evaluation_runs_and_scores(tmp_path):

@@ -250,7 +250,37 @@ GOES_ON = ("negative_task", "addition", "continue", "unclear", "specific_constra
 # "leave the rest" after "that's not trash" for "continue")
 FOLLOW_UP_SHARE = 0.3
 NEGATIVE_NEXT_SHARE = 0.5  # how often a training "don't touch X" names the object the plan would take next
+FAILED_ATTEMPT_SHARE = 0.25  # how often a training conversation's history holds a missed pick (failed_attempt)
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
+
+
+def failed_attempt(layout: Layout, ex: Example, rng: random.Random) -> list | None:
+    """``ex``'s turns with a failed attempt in the command history: a pick of an object still there (its
+    pick not in ``ex.done``, so the frame shows it), alone or with the put that followed a missed grasp,
+    where the gripper was empty. The label stays the oracle's for the state. In the closed loop the
+    history holds every command issued, made or missed; written from demos alone, every pick in it had
+    worked, and after a missed one the VLM asked for what the user had excluded since (README).
+    None where no such attempt fits."""
+    from hirobot_sim.expert import pick_label, place_label
+
+    try:
+        spec, _ = apply_intent(layout, {"base": ex.intent["base"]}, [])
+    except IntentError:
+        return None
+    still = [o for o in spec.targets if o != "basket" and layout.object(o).kind != "bread"
+             and pick_label(layout, o) not in ex.done]
+    # before a pick the gripper is empty; so it is at the end when nothing is held and no words are due
+    spots = [i for i, (role, text) in enumerate(ex.turns[:len(ex.turns) - ex.since]) if role == "command"
+             and text.startswith("pick up")]
+    if ex.turns[-1][0] == "command" and not ex.since and held_object(layout, ex.done) is None:
+        spots.append(len(ex.turns))
+    if not still or not spots:
+        return None
+    obj, at = rng.choice(still), rng.choice(spots)
+    attempt = [["command", pick_label(layout, obj)]]
+    if rng.random() < 0.5:
+        attempt.append(["command", place_label(layout, obj, spec.targets[obj], first_bread=False)])
+    return ex.turns[:at] + attempt + ex.turns[at:]
 
 
 def _alias(layout: Layout, obj_id: str, rng: random.Random, evaluation: bool) -> str | None:

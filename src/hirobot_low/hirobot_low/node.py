@@ -3,7 +3,8 @@
 Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/joint_states and
 /hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
 A new command triggers an inference at once; under the same command each chunk is guided by the
-rest of the previous one (parameter ``guide_time``, 0: off; LowLevelRunner). Missing cameras, odd
+rest of the previous one (parameter ``guide_time``, 0: off; ``fresh_commands``: never for these, the
+base's drives; LowLevelRunner). Missing cameras, odd
 image sizes or encodings and NaN states are logged and skipped; the node keeps running. Logs chunk
 latency p50/p95 every 10 s.
 """
@@ -23,7 +24,7 @@ from hirobot_common import topics
 from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, Command
 
-from .policy import GUIDE_TIME, LowLevelRunner
+from .policy import FRESH_COMMANDS, GUIDE_TIME, LowLevelRunner
 
 CONTROL_PERIOD = 0.02  # the robot bridge executes chunks at 50 Hz
 
@@ -36,12 +37,14 @@ class LowLevelNode(Node):
         self.declare_parameter("threads", 1)
         self.declare_parameter("max_image_age", 0.5)
         self.declare_parameter("guide_time", GUIDE_TIME)
+        self.declare_parameter("fresh_commands", list(FRESH_COMMANDS))  # command prefixes never guided
         p = self.get_parameter
         checkpoint = pathlib.Path(p("checkpoint").value)
         if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
             checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint  # the checkpoints shipped in the repo
         self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value),
-                                     guide_time=float(p("guide_time").value))
+                                     guide_time=float(p("guide_time").value),
+                                     fresh_commands=tuple(p("fresh_commands").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None

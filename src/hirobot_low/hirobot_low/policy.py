@@ -15,18 +15,25 @@ from .data import image_tensor
 
 
 GUIDE_TIME = 0.5  # flow time a guided chunk starts at (FlowVLA.predict_action_chunk); 0: every chunk fresh
+# Commands sampled fresh at every replan all the same: the mobile base's drives, whose turn rate must fall
+# as the heading nears the stop; a guided chunk carries the rate of the one under way on past it
+# (measured in grocery: "go to the table" 0/20 guided, README)
+FRESH_COMMANDS = ("go to ",)
 
 
 class LowLevelRunner:
     """``guide_time``: replanning under the same command starts each chunk from the rest of the previous
-    one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09)."""
+    one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09),
+    except for commands that start with one of ``fresh_commands``."""
 
-    def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME):
+    def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME,
+                 fresh_commands: tuple = FRESH_COMMANDS):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_policy(checkpoint)
         self.cfg = self.model.cfg
         self.guide_time = guide_time
+        self.fresh_commands = tuple(fresh_commands)
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
 
@@ -51,7 +58,7 @@ class LowLevelRunner:
                  "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
         guide = None
         if self.guide_time and executed is not None and self._last is not None and self._last[0] == command \
-                and 0 <= executed < self.cfg.horizon:
+                and 0 <= executed < self.cfg.horizon and not command.startswith(self.fresh_commands):
             rest = self._last[1][executed:]
             guide = torch.from_numpy(np.concatenate([rest, np.repeat(rest[-1:], executed, axis=0)]))[None]
         actions = self.model.predict_action_chunk(batch, noise, guide, self.guide_time)[0].numpy()

@@ -21,8 +21,9 @@ class FlowVLAConfig:
         the others (grippers, base velocities) are absolute.
       heading_state_dims: state entries that are angles about the vertical (the mobile base's yaw, an
         unwrapped hinge angle): the state token gets their (cos, sin), which stay continuous where the
-        angle wraps, in place of the normalized value (measured: turning to the table at -pi, the
-        grocery policy overshot past the demos' range of the raw angle and stalled or spun on).
+        angle wraps, in place of the normalized value. Opt-in (grocery: [16]): the grocery policy
+        overshoots -pi turning to the table, past every demo's raw angle, but 2500 steps with it
+        reached the table in 1 of 20 held-out episodes, the shipped policy in 3 (README).
     Architecture
       d_model, n_heads, ff_mult: transformer width, heads, MLP expansion.
       prefix_layers: layers of the bidirectional prefix transformer (images, command, state).

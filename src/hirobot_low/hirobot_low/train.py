@@ -24,7 +24,7 @@ import torch
 from hirobot_common.checkpoint import warm_start
 from hirobot_common.training import distributed_setup, train
 
-from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, base_dims, fixed_camera, sample_layout
+from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, fixed_camera, sample_layout
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
@@ -121,8 +121,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     defaults = {"cameras": cameras, "keypoint_camera": fixed[0] if fixed else "",
                 "wrist_keypoint_cameras": [c for c in cameras if c not in fixed],
                 "state_dim": first.state.shape[1], "action_dim": first.action.shape[1],
-                "relative_action_dims": [d for a in range(len(layout.arms)) for d in arm_joint_dims(a)],
-                "heading_state_dims": base_dims(len(layout.arms))[2:] if layout.mobile else []}
+                "relative_action_dims": [d for a in range(len(layout.arms)) for d in arm_joint_dims(a)]}
     cfg = FlowVLAConfig(**{**defaults, **overrides})
     del first
     words_share = words_share if words else 0.0

@@ -95,6 +95,23 @@ def test_a_label_that_names_either_of_two_objects_points_at_the_one_its_gripper_
         assert sample["target_valid"] and torch.allclose(sample["target_xyz"], torch.tensor(pos, dtype=torch.float32))
 
 
+def test_a_mobile_base_learns_the_target_in_its_own_frame_and_fixed_arms_in_the_world():
+    """Grocery's state ends with the base's x, y, yaw: the target head is trained on the point as the
+    base sees it (1 m to its left, turned a quarter left, is 1 m ahead); the arms-only states of the
+    other domains keep world coordinates."""
+    from hirobot_low.data import target_fields
+    from hirobot_sim.scene import base_dims
+
+    point = np.array([1.0, 1.5, 0.8])
+    grocery = np.zeros(17)
+    grocery[base_dims(2)] = [1.0, 0.5, np.pi / 2]
+    ahead = target_fields(point, grocery, None, None)
+    assert torch.allclose(ahead["target_xyz"], torch.tensor([1.0, 0.0, 0.8]), atol=1e-6)
+    for arms_only in (np.zeros(7), np.zeros(14)):
+        assert torch.allclose(target_fields(point, arms_only, None, None)["target_xyz"], torch.tensor(point, dtype=torch.float32))
+    assert not target_fields(None, grocery, None, None)["target_valid"]
+
+
 def test_posed_grounding_samples_teach_where_the_named_object_is_and_no_actions(demos):
     """Grounding-only samples: a training layout with the arm posed as in a demo state, a pick command
     whose target is that object (also in the wrist camera, where it is in view), and no action

@@ -169,8 +169,9 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
         out = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(wrist_pixels, ok)]),
                                            dtype=torch.float32),
                "wrist_pixel_valid": torch.tensor(ok)}
-    if xyz is not None and len(state) >= 17:  # mobile base: the point in the base's frame
-        bx, by, yaw = state[14:17]
+    arms, base = divmod(len(state), ARM_JOINTS + 1)  # World.state: per arm joints + gripper, then the base
+    if xyz is not None and base:  # mobile base: the point in the base's frame
+        bx, by, yaw = state[base_dims(arms)]
         dx, dy = xyz[0] - bx, xyz[1] - by
         xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
     pixel = project_to_camera(keypoint_camera, xyz) if xyz is not None and keypoint_camera else None

@@ -146,3 +146,36 @@ def test_scenarios_name_objects_of_the_layout():
             for _, words, op in sc["events"]:
                 if op[0] in ("without", "add"):
                     assert op[1] in names and op[1] in words, (domain, sc)
+
+
+def test_an_episode_repeats_whether_its_worker_built_the_models_for_it_or_had_them(monkeypatch):
+    """The low level's noise is seeded per episode: building a model draws from torch's generator too,
+    and a worker builds them once, so its first episode must not draw other noise than a later one."""
+    import torch
+    from hirobot_high import closed_loop
+
+    torch.set_num_threads(1)
+    closed_loop._low.cache_clear()
+    closed_loop._high.cache_clear()
+    real_low = closed_loop._low
+
+    def executed_chunks():
+        chunks = []
+
+        class Recording:
+            def __init__(self, runner):
+                self.runner, self.cfg = runner, runner.cfg
+
+            def chunk(self, *args, **kwargs):
+                out = self.runner.chunk(*args, **kwargs)
+                chunks.append(np.array(out[0]))
+                return out
+
+        monkeypatch.setattr(closed_loop, "_low", lambda domain, method="": Recording(real_low(domain, method)))
+        row = closed_loop.run_episode("table_bussing", "hi_robot", "negative", 1000, max_seconds=1.0)
+        return row, np.stack(chunks)
+
+    first, built = executed_chunks()      # the models built inside the episode, after nothing was cached
+    again, cached = executed_chunks()     # the same episode with both models cached
+    assert first["predictions"] == again["predictions"]
+    assert built.shape == cached.shape and len(built) >= 5 and np.array_equal(built, cached)

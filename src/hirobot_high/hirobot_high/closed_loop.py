@@ -163,7 +163,6 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 failures_dir: str | None = None) -> dict:
     """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
     The low level's noise is seeded by the episode's seed, so a rerun repeats it."""
-    torch.manual_seed(seed)
     world = World(domain, seed)
     layout = world.layout
     scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
@@ -171,6 +170,9 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     low = _low(domain, method)
     reached = set()  # the grocery stops the base has stood at (done_from_world)
     high = OracleHigh(layout) if method == "oracle" else None if method in FLAT_METHODS else _high(method, domain)
+    # after the models exist: building one draws from the same generator, and they are cached, so seeded
+    # before, a worker's first episode drew other noise than the same episode run later
+    torch.manual_seed(seed)
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
     command, last_high, trigger = None, -1e9, True

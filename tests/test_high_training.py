@@ -95,42 +95,6 @@ def test_training_histories_hold_missed_picks_and_the_labels_follow_the_state(de
     assert not any(missed(ex) for ex in build_examples([ep], Generator(seed=2), evaluation=True, seed=2, per_segment=4))
 
 
-def test_training_histories_end_now_and_then_in_a_pick_the_words_ruled_out(demos, monkeypatch):
-    """In the closed loop a wrong pick, once issued, was kept: some training histories end in a pick of
-    an object the words rule out, after they were answered and with the gripper empty, labelled by the
-    state (never that pick); evaluation's never."""
-    from hirobot_high import data
-    from hirobot_high.data import build_examples
-    from hirobot_high.intent import acceptable_commands, apply_intent, held_object
-    from hirobot_high.pgen import Generator
-    from hirobot_sim.episodes import DemoDataset
-    from hirobot_sim.expert import pick_label
-    from hirobot_sim.scene import sample_layout
-
-    ep = DemoDataset(demos).episode(0)
-    layout = sample_layout(ep.domain, ep.seed)
-
-    def ends_in_ruled_out_pick(ex) -> bool:
-        if ex.turns[-1][0] != "command" or not ex.turns[-1][1].startswith("pick up"):
-            return False
-        targets = apply_intent(layout, ex.intent, ex.done)[0].targets
-        return ex.turns[-1][1] not in {pick_label(layout, o) for o in targets}
-
-    def share(examples):
-        return sum(map(ends_in_ruled_out_pick, examples)) / len(examples)
-
-    train = build_examples([ep], Generator(seed=4), seed=4, per_segment=4)
-    wrong = [ex for ex in train if ends_in_ruled_out_pick(ex)]
-    assert len(wrong) >= 5 and {ex.scenario for ex in wrong} & {"negative_task", "stop"}
-    for ex in wrong:
-        assert ex.command in ex.acceptable == acceptable_commands(layout, ex.intent, ex.done)
-        assert ex.turns[-1][1] not in ex.acceptable and ex.response == "none" and held_object(layout, ex.done) is None
-    monkeypatch.setattr(data, "RULED_OUT_PICK_SHARE", 0.0)  # the rest of such endings: failed_attempt's
-    assert share(build_examples([ep], Generator(seed=4), seed=4, per_segment=4)) < share(train) / 2
-    monkeypatch.undo()
-    assert share(build_examples([ep], Generator(seed=4), evaluation=True, seed=4, per_segment=4)) == 0
-
-
 def test_a_skill_is_done_from_the_step_the_scorer_counts_it_in_every_domain():
     """The demos label a skill until its motion ends (the lift, the back-off, the last centimetres of
     a drive); the closed loop's state reader counts it done at the grasp, the release, the arrival.

@@ -251,7 +251,6 @@ GOES_ON = ("negative_task", "addition", "continue", "unclear", "specific_constra
 FOLLOW_UP_SHARE = 0.3
 NEGATIVE_NEXT_SHARE = 0.5  # how often a training "don't touch X" names the object the plan would take next
 FAILED_ATTEMPT_SHARE = 0.25  # how often a training conversation's history holds a missed pick (failed_attempt)
-RULED_OUT_PICK_SHARE = 0.5  # how often, where one fits, a training history ends in a pick the words rule out
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
 
 
@@ -282,25 +281,6 @@ def failed_attempt(layout: Layout, ex: Example, rng: random.Random) -> list | No
     if rng.random() < 0.5:
         attempt.append(["command", place_label(layout, obj, spec.targets[obj], first_bread=False)])
     return ex.turns[:at] + attempt + ex.turns[at:]
-
-
-def ruled_out_pick(layout: Layout, ex: Example, rng: random.Random) -> list | None:
-    """``ex``'s turns ending in a pick of an object the words rule out (excluded, not asked for, or
-    anything after "stop"), issued after they were answered, with nothing in the gripper; the label
-    stays the oracle's for the state. Every last command in a demo's history was right, so in the
-    closed loop a wrong pick, once issued, was kept: "don't touch the black fork", then "pick up the
-    black fork" and no words could turn it round (README). None where no such pick fits."""
-    from hirobot_sim.expert import pick_label
-
-    if ex.response != "none" or ex.turns[-1][0] == "user" or held_object(layout, ex.done) is not None:
-        return None
-    try:
-        spec, _ = apply_intent(layout, ex.intent, ex.done)
-    except IntentError:
-        return None
-    wrong = sorted({pick_label(layout, o.id) for o in layout.objects if o.id not in spec.targets
-                    and o.id != "basket" and o.kind != "bread"} - set(ex.done) - set(ex.acceptable))
-    return ex.turns + [["command", rng.choice(wrong)]] if wrong else None
 
 
 def _alias(layout: Layout, obj_id: str, rng: random.Random, evaluation: bool) -> str | None:

@@ -170,7 +170,7 @@ CONSTRAINTS = {  # specific constraints as interjections: words -> the selector 
 NEGATIVE = {"plain": ["don't touch the {thing}", "leave the {thing} alone", "do not take the {thing}",
                       "keep the {thing} where it is", "leave the {thing}", "don't pick up the {thing}",
                       "not the {thing} please", "I want to keep the {thing}", "forget about the {thing}",
-                      "you can leave the {thing} out", "let the {thing} be",
+                      "you can leave the {thing} out", "don't put the {thing} away", "let the {thing} be",
                       "keep your hands off the {thing}", "exclude the {thing}", "actually, not the {thing}",
                       "I'd rather you didn't take the {thing}", "drop the {thing} from the list", "no {thing} for now"],
             "polite": ["please don't take the {thing}", "could you leave the {thing} where it is?",

@@ -97,8 +97,8 @@ def test_a_label_that_names_either_of_two_objects_points_at_the_one_its_gripper_
 
 def test_a_mobile_base_learns_the_target_in_its_own_frame_and_fixed_arms_in_the_world():
     """Grocery's state ends with the base's x, y, yaw: the target head is trained on the point as the
-    base sees it (1 m to its left, turned a quarter left, is 1 m ahead); the arms-only states of the
-    other domains keep world coordinates."""
+    base sees it (a point 1 m along +y from a base turned to face +y is 1 m ahead of it); the arms-only
+    states of the other domains keep world coordinates."""
     from hirobot_low.data import target_fields
     from hirobot_sim.scene import base_dims
 

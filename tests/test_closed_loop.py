@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 
-from conftest import run_hirobot
+from conftest import ROOT, run_hirobot
 from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize, task_progress
 from hirobot_high.intent import HOME, acceptable_commands, choice_specs
 from hirobot_sim.expert import SHELF_STOP, run_task
@@ -122,6 +122,29 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
         assert (r["failure_frame"] is not None) == bool(wrong)
         if wrong:
             assert cv2.imread(r["failure_frame"]).shape == (224, 224, 3)
+
+
+def test_eval_runs_the_checkpoint_it_is_given_and_will_not_mix_two_in_one_results_file(tmp_path):
+    """--checkpoint NAME=PATH replaces checkpoints/NAME in every worker (HIROBOT_ROOT cannot: the hirobot
+    wrapper resets it to the repo). Given the ablation's weights, hi_robot decides what the ablation does."""
+    other = ROOT / "checkpoints" / "high_no_synthetic"
+    out = tmp_path / "results.jsonl"
+    args = ["eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "2", "--scenarios", "negative",
+            "--workers", "1", "--out", str(out)]
+    result = run_hirobot(*args, "--methods", "hi_robot,hi_robot_no_synth", "--checkpoint", f"high={other}", timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = {r["method"]: r for r in map(json.loads, out.read_text().splitlines())}
+    assert rows["hi_robot"]["checkpoints"] == {"low": "checkpoints/low_table_bussing", "high": str(other)}
+    assert rows["hi_robot_no_synth"]["checkpoints"]["high"] == "checkpoints/high_no_synthetic"
+    assert rows["hi_robot"]["predictions"] == rows["hi_robot_no_synth"]["predictions"]
+    # resuming on the shipped weights would put two models' episodes in one row of the table: refused
+    before = out.read_text()
+    again = run_hirobot(*args, "--methods", "hi_robot")
+    assert again.returncode == 2 and "another --out" in again.stderr, again.stderr[-2000:]
+    assert out.read_text() == before
+    for bad in ("high", "hgih=" + str(other), f"high={tmp_path}"):
+        refused = run_hirobot(*args, "--methods", "hi_robot", "--checkpoint", bad)
+        assert refused.returncode == 2 and "--checkpoint" in refused.stderr, (bad, refused.stderr[-2000:])
 
 
 def test_summary_averages_per_method_and_scenario():

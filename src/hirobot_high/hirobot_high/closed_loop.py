@@ -16,6 +16,9 @@ without p_gen). Results append to a JSONL file
 (resumable: finished episodes are skipped), episodes run in parallel processes.
 
   hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl
+  hirobot eval --methods hi_robot --checkpoint high=runs/high_candidate --out runs/candidate/results.jsonl
+
+Each row records the checkpoints it ran on; resuming a results file on other ones is refused.
 """
 
 from __future__ import annotations
@@ -46,9 +49,34 @@ FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words 
 HIGH_PERIOD_S = 1.0
 CHUNK_EVERY = 5           # control steps per low-level chunk (0.1 s: the node's 10 Hz)
 ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
-LOW_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}" for d in DOMAINS}
-FLAT_SYNTH_CHECKPOINTS = {d: ROOT / "checkpoints" / f"low_{d}_flat_synth" for d in DOMAINS}
-HIGH_CHECKPOINTS = {"hi_robot": ROOT / "checkpoints" / "high", "hi_robot_no_synth": ROOT / "checkpoints" / "high_no_synthetic"}
+HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"}  # method -> name in checkpoints/
+CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
+_replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
+
+
+def use_checkpoints(replaced: dict[str, str]) -> None:
+    """Evaluate the checkpoints at these paths in place of the shipped ones of these names."""
+    _replaced.clear()
+    _replaced.update(replaced)
+    _high.cache_clear()
+    _low.cache_clear()
+
+
+def checkpoint_path(name: str) -> str:
+    return _replaced.get(name, str(ROOT / "checkpoints" / name))
+
+
+def low_checkpoint(domain: str, method: str) -> str:
+    return f"low_{domain}_flat_synth" if method == "flat_synth" else f"low_{domain}"
+
+
+def episode_checkpoints(domain: str, method: str) -> dict:
+    """The checkpoints an episode of ``method`` runs on, as its result row records them: the shipped ones
+    relative to the repo (a clone elsewhere resumes the same results), replacements as given."""
+    names = {"low": low_checkpoint(domain, method)}
+    if method in HIGH_CHECKPOINTS:
+        names["high"] = HIGH_CHECKPOINTS[method]
+    return {role: _replaced.get(name, f"checkpoints/{name}") for role, name in names.items()}
 
 
 # --- scenarios: a prompt and timed interjections, each with what it does to the intent -----------------
@@ -138,14 +166,13 @@ def _high(method: str, domain: str):
         from .data import domain_skills
         return ZeroShotHighLevel(domain_skills(domain), threads=1)
     from .policy import HighLevelRunner
-    return HighLevelRunner(str(HIGH_CHECKPOINTS[method]), domain, threads=1)
+    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1)
 
 
 @functools.lru_cache(maxsize=3)
 def _low(domain: str, method: str = ""):
     from hirobot_low.policy import LowLevelRunner
-    table = FLAT_SYNTH_CHECKPOINTS if method == "flat_synth" else LOW_CHECKPOINTS
-    return LowLevelRunner(str(table[domain]), threads=1)
+    return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1)
 
 
 def task_progress(layout, intent: dict, world) -> tuple[float, int]:
@@ -227,7 +254,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     return {"domain": domain, "method": method, "scenario": scenario_name, "seed": seed, "progress": progress,
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
-            "high_latency_ms": float(np.median(lat) * 1000) if lat else None}
+            "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
+            "checkpoints": episode_checkpoints(domain, method)}
 
 
 def _job(args):
@@ -336,11 +364,28 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=45.0, help="simulated seconds per episode")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="eval/results.jsonl")
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                    help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
+                         f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
     args = ap.parse_args(argv)
+    replaced = {}
+    for item in args.checkpoint:
+        name, sep, path = item.partition("=")
+        if not sep or name not in CHECKPOINT_NAMES:
+            ap.error(f"--checkpoint {item!r}: expected NAME=PATH with NAME one of {', '.join(CHECKPOINT_NAMES)}")
+        if not (pathlib.Path(path) / "config.json").is_file():
+            ap.error(f"--checkpoint {item!r}: {path} is not a checkpoint folder (no config.json)")
+        replaced[name] = str(pathlib.Path(path).resolve())
+    use_checkpoints(replaced)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in
-            (json.loads(line) for line in out.read_text().splitlines() if line.strip())} if out.exists() else set()
+    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
+    for r in rows:  # resuming on other weights would put two models' episodes in one table row
+        this_run = episode_checkpoints(r["domain"], r["method"])
+        if r["method"] in args.methods.split(",") and r.get("checkpoints", this_run) != this_run:
+            ap.error(f"{out} holds {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
+                     "give this run another --out")
+    done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []
     for domain in args.domains.split(","):
         for seed in range(1000, 1000 + args.episodes):
@@ -353,7 +398,8 @@ def main(argv=None) -> int:
                         jobs.append((domain, method, name, seed, args.seconds, str(out.parent / "failures")))
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
-    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool, open(out, "a") as f:
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints, (replaced,)) as pool, \
+            open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")
             f.flush()

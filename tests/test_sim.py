@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hirobot_sim.execution import ChunkExecutor, ChunkRejected, validate_chunk
-from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, project_to_camera, sample_layout
+from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, project_to_camera, sample_layout, state_layout
 from hirobot_sim.tasks import TaskSpec, make_task, score, score_world, tasks_for
 from hirobot_sim.world import ACTION_DIM, World
 
@@ -20,6 +20,7 @@ def test_scene_loads_and_renders_every_camera(domain):
             assert img.shape == (224, 224, 3) and img.dtype == np.uint8
             assert img.std() > 10, f"{cam} image is flat"
         assert world.state().shape == ({"table_bussing": 7, "sandwich": 14, "grocery": 17}[domain],)
+        assert state_layout(len(world.state())) == (len(world.arms), domain == "grocery")
         lo, hi = world.action_limits()
         assert lo.shape == hi.shape == (ACTION_DIM[domain],)
     finally:
@@ -62,6 +63,8 @@ def test_fixed_camera_projection_lands_on_the_rendered_object(domain):
 
 
 def test_unknown_domain_and_task_are_clear_errors():
+    with pytest.raises(ValueError, match="per arm"):
+        state_layout(9)
     with pytest.raises(ValueError, match="unknown domain 'kitchen'"):
         sample_layout("kitchen", 0)
     with pytest.raises(ValueError, match="unknown table bussing task"):

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import (ARM_JOINTS, arm_joint_dims, base_dims, fixed_camera, gripper_dims, project_point,
-                               project_to_camera)
+from hirobot_sim.scene import (arm_joint_dims, base_dims, fixed_camera, gripper_dims, project_point, project_to_camera,
+                               state_layout)
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -148,7 +148,7 @@ class ChunkSamples(torch.utils.data.Dataset):
         state = self.states[e][k]
         # a pick's object is only where it lay until the gripper closes on it
         grasping = self.labels[e][k].startswith("pick") and \
-            bool((state[gripper_dims(len(state) // (ARM_JOINTS + 1))] > 0.5).any())
+            bool((state[gripper_dims(state_layout(len(state))[0])] > 0.5).any())
         wrist = [project_point(pos[frame], rot[frame], fovy, xyz) if xyz is not None and not grasping else None
                  for pos, rot, fovy in self.wrist_poses[e]] if self.cfg.wrist_keypoint_cameras else None
         return {**target_fields(xyz, state, self.keypoint_camera, wrist),
@@ -169,7 +169,7 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
         out = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(wrist_pixels, ok)]),
                                            dtype=torch.float32),
                "wrist_pixel_valid": torch.tensor(ok)}
-    arms, base = divmod(len(state), ARM_JOINTS + 1)  # World.state: per arm joints + gripper, then the base
+    arms, base = state_layout(len(state))
     if xyz is not None and base:  # mobile base: the point in the base's frame
         bx, by, yaw = state[base_dims(arms)]
         dx, dy = xyz[0] - bx, xyz[1] - by

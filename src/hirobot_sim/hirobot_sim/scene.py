@@ -25,6 +25,14 @@ def arm_joint_dims(arm: int) -> list[int]:
     return list(range(arm * (ARM_JOINTS + 1), arm * (ARM_JOINTS + 1) + ARM_JOINTS))
 
 
+def state_layout(state_dim: int) -> tuple[int, bool]:
+    """(arms, mobile base?) of a joint state of ``state_dim`` dims (World.state's layout)."""
+    arms, rest = divmod(state_dim, ARM_JOINTS + 1)
+    if rest not in (0, 3):
+        raise ValueError(f"a joint state of {state_dim} dims is not {ARM_JOINTS + 1} per arm plus an optional base x, y, yaw")
+    return arms, rest == 3
+
+
 def base_dims(arms: int) -> list[int]:
     """Where the mobile base's x, y, yaw sit in a joint state with ``arms`` arms (World.state's layout)."""
     return list(range(arms * (ARM_JOINTS + 1), arms * (ARM_JOINTS + 1) + 3))

@@ -187,12 +187,17 @@ def task_progress(layout, intent: dict, world) -> tuple[float, int]:
 
 
 def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
-                failures_dir: str | None = None) -> dict:
+                failures_dir: str | None = None, scenario: dict | None = None, on_decision=None) -> dict:
     """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
-    The low level's noise is seeded by the episode's seed, so a rerun repeats it."""
+    The low level's noise is seeded by the episode's seed, so a rerun repeats it.
+    ``scenario``: run this one instead of the named one; an event's words may be a callable
+    ``(done, intent, turns) -> (words, ops) | None``, drawn when the event is due (rollouts.py).
+    ``on_decision(image, state, turns, intent, done, acceptable, decision, triggered)``: called at every
+    high-level decision, with the turns it saw."""
     world = World(domain, seed)
     layout = world.layout
-    scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
+    if scenario is None:
+        scenario = next(s for s in scenarios(domain, layout) if s["name"] == scenario_name)
     intent = {"base": scenario["base"], "ops": list(scenario.get("ops", []))}
     low = _low(domain, method)
     reached = set()  # the grocery stops the base has stood at (done_from_world)
@@ -211,8 +216,15 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
         t = k / CONTROL_HZ
         while events and t >= events[0][0]:
             _, words, op = events.pop(0)
+            if callable(words):
+                drawn = words(done_from_world(world, reached), intent, turns)
+                if drawn is None:
+                    continue
+                words, ops = drawn
+            else:
+                ops = [op]
             turns.append(["user", words])
-            intent["ops"].append(op)
+            intent["ops"] += ops
             trigger = True
         if high is None:  # flat VLA: the user's latest words are the command
             command = turns[-1][1] if turns[-1][0] == "user" else command
@@ -227,6 +239,9 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
                 ok = [HOME]
             predictions.append({"t": round(t, 2), "command": d.command, "ok": d.command in ok,
                                 "after": turns[-1][1] if turns[-1][0] == "user" else "", "expected": ok[:3]})
+            if on_decision is not None:
+                on_decision(image, world.state(), [list(turn) for turn in turns],
+                            {"base": intent["base"], "ops": [list(op) for op in intent["ops"]]}, done, ok, d, trigger)
             if failures_dir and failure_frame is None and d.command not in ok:
                 import cv2
                 failure_frame = str(pathlib.Path(failures_dir) / f"{domain}_{method}_{scenario_name}_{seed}.png")

@@ -27,6 +27,7 @@ from .data import (Conversations, build_vocab, collate, demo_conversations, doma
                    precompute_text_features, scene_labels)
 from .modeling_hi_vlm import HiVLM
 from .pgen import CLARIFY, Generator
+from .rollouts import load_rollouts
 from .vision_pretrain import VISION_PARTS, load_vision
 
 
@@ -56,6 +57,10 @@ def main(argv=None) -> int:
                          "lying there (policy.affordable_skills; comma-separated; default: none)")
     ap.add_argument("--oversample", default="",
                     help="SCENARIO=K,...: each conversation of these scenario types K times (a weak scenario's weight)")
+    ap.add_argument("--rollouts", nargs="*", default=[],
+                    help="folders of the high level's own closed-loop decisions labelled by the oracle "
+                         "(hirobot_high.rollouts, DAgger), trained on beside the demos' conversations")
+    ap.add_argument("--rollout-repeat", type=int, default=1, help="each rollout decision this many times an epoch")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
@@ -80,6 +85,16 @@ def main(argv=None) -> int:
         print(f"no successful episodes of {domains} in {args.demos}", file=sys.stderr)
         return 2
     examples = oversample(examples, args.oversample)
+    n_rollout = 0
+    for folder in args.rollouts:
+        extra, extra_frames, extra_states = load_rollouts(folder, size)
+        if not extra:
+            print(f"--rollouts {folder}: no collected episodes there", file=sys.stderr)
+            return 2
+        examples += extra * args.rollout_repeat
+        frames.update(extra_frames)
+        states.update(extra_states)
+        n_rollout += len(extra)
     skills = {d: domain_skills(d) for d in domains}
     affordance_domains = args.affordance_domains.split(",") if args.affordance_domains else domains
     texts = [ex.command for ex in examples] + [ex.utterance for ex in examples] + [CLARIFY]
@@ -120,14 +135,16 @@ def main(argv=None) -> int:
     data = Conversations(examples, frames, cfg, scenes, states)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
-        print(f"{n_episodes} episodes, {len(examples)} conversations ({encoded} distinct texts), vocabulary {len(vocab)}, "
+        print(f"{n_episodes} episodes, {len(examples)} conversations ({n_rollout} closed-loop decisions x "
+              f"{args.rollout_repeat}; {encoded} distinct texts), vocabulary {len(vocab)}, "
               f"{params / 1e6:.2f} M parameters, {world} process(es)", file=sys.stderr)
 
     def save(ema, step):
         save_checkpoint(ema, args.out, "hi_vlm", meta={"step": step, "episodes": n_episodes, "skills": skills,
                                                        "affordance_domains": affordance_domains,
                                                        "put_gate_domains": [d for d in args.put_gate_domains.split(",") if d],
-                                                       "synthetic": not args.no_synthetic, "examples": len(examples)})
+                                                       "synthetic": not args.no_synthetic, "examples": len(examples),
+                                                       "rollout_decisions": n_rollout})
 
     train(model, data, cfg, args.out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
           log_every=args.log_every, save_every=args.save_every, collate_fn=collate, title="next-token loss",

@@ -143,6 +143,26 @@ def test_training_negatives_lean_on_the_object_the_plan_takes_next():
     assert train > 0.55 and train > held + 0.15, (train, held)  # measured 0.67 vs 0.42
 
 
+def test_told_to_leave_the_only_object_left_the_arm_goes_home():
+    """The closed loop's other miss (README): the excluded object is all that is left, and the model picked
+    it anyway. Training holds that moment, fresh and answered, labelled home."""
+    from hirobot_high.intent import HOME
+    from hirobot_sim.expert import pick_label
+
+    found = collections.Counter()
+    for layout, done, examples in walk(Generator(seed=2), "table_bussing", seeds=range(30)):
+        for ex in examples:
+            if ex.scenario != "negative_task" or ex.follows or ex.intent["ops"][-1][0] != "without":
+                continue
+            prior = dict(ex.intent, ops=ex.intent["ops"][:-1])
+            left = remaining_steps(layout, apply_intent(layout, prior, done)[0], done)
+            excluded = {pick_label(layout, o) for o in select(layout, ex.intent["ops"][-1][1])}
+            if left[0] in excluded and left[2:] == [HOME]:  # its pick, its put, home: nothing else
+                assert ex.command == HOME and ex.acceptable == [HOME], ex
+                found[ex.response] += 1
+    assert found["confirmation"] >= 3 and found["none"] >= 3, found
+
+
 def test_held_out_families_never_reach_training():
     gen = Generator(seed=3, held_out=("casual",))
     train = [ex for d in DOMAINS for _, _, exs in walk(gen, d) for ex in exs]

@@ -55,6 +55,12 @@ def test_collected_episodes_load_for_training_and_a_rerun_has_nothing_left(colle
     assert sorted(p.name for p in collected.iterdir()) == before
     with pytest.raises(SystemExit):  # the evaluation's held-out seeds are never trained on
         rollouts.main(["--seeds", "990", "1001", "--out", str(tmp_path)])
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for path in collected.iterdir():
+        (broken / path.name).write_bytes(path.read_bytes()[: 200 if path.suffix == ".npz" else None])
+    with pytest.raises(ValueError, match="not a collected rollout episode"):
+        rollouts.load_rollouts(broken, 32)
 
 
 def test_training_takes_the_rollouts_beside_the_demos(collected, tmp_path):

@@ -147,11 +147,17 @@ def load_rollouts(folder, size: int) -> tuple[list, dict, dict]:
 
     examples, frames, states = [], {}, {}
     for meta_path in sorted(pathlib.Path(folder).glob("*.json")):
-        meta = json.loads(meta_path.read_text())
-        with np.load(meta_path.with_suffix(".npz")) as arrays:
-            imgs, sts = arrays["images"], arrays["states"]
-        for d in meta["examples"]:
-            ex = Example(**d)
+        try:
+            meta = json.loads(meta_path.read_text())
+            with np.load(meta_path.with_suffix(".npz")) as arrays:
+                imgs, sts = arrays["images"], arrays["states"]
+            episode = [Example(**d) for d in meta["examples"]]
+            if len(imgs) != len(episode) or len(sts) != len(episode):
+                raise ValueError(f"{len(episode)} decisions but {len(imgs)} images and {len(sts)} states")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{meta_path}: not a collected rollout episode ({exc}); delete it and its .npz "
+                             "and run hirobot_high.rollouts again to collect it anew") from None
+        for ex in episode:
             img = imgs[ex.frame]
             if img.shape[1] != size:
                 img = cv2.resize(img.transpose(1, 2, 0), (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)

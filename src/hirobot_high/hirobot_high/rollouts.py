@@ -30,6 +30,7 @@ import pathlib
 import random
 import sys
 import time
+import zipfile
 
 import numpy as np
 
@@ -154,7 +155,7 @@ def load_rollouts(folder, size: int) -> tuple[list, dict, dict]:
             episode = [Example(**d) for d in meta["examples"]]
             if len(imgs) != len(episode) or len(sts) != len(episode):
                 raise ValueError(f"{len(episode)} decisions but {len(imgs)} images and {len(sts)} states")
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{meta_path}: not a collected rollout episode ({exc}); delete it and its .npz "
                              "and run hirobot_high.rollouts again to collect it anew") from None
         for ex in episode:

@@ -62,6 +62,19 @@ def use_checkpoints(replaced: dict[str, str]) -> None:
     _low.cache_clear()
 
 
+def parse_checkpoints(items: list[str]) -> dict[str, str]:
+    """``--checkpoint NAME=PATH`` options -> {name: absolute path}; ValueError naming a bad one."""
+    replaced = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or name not in CHECKPOINT_NAMES:
+            raise ValueError(f"--checkpoint {item!r}: expected NAME=PATH with NAME one of {', '.join(CHECKPOINT_NAMES)}")
+        if not (pathlib.Path(path) / "config.json").is_file():
+            raise ValueError(f"--checkpoint {item!r}: {path} is not a checkpoint folder (no config.json)")
+        replaced[name] = str(pathlib.Path(path).resolve())
+    return replaced
+
+
 def checkpoint_path(name: str) -> str:
     return _replaced.get(name, str(ROOT / "checkpoints" / name))
 
@@ -383,14 +396,10 @@ def main(argv=None) -> int:
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
     args = ap.parse_args(argv)
-    replaced = {}
-    for item in args.checkpoint:
-        name, sep, path = item.partition("=")
-        if not sep or name not in CHECKPOINT_NAMES:
-            ap.error(f"--checkpoint {item!r}: expected NAME=PATH with NAME one of {', '.join(CHECKPOINT_NAMES)}")
-        if not (pathlib.Path(path) / "config.json").is_file():
-            ap.error(f"--checkpoint {item!r}: {path} is not a checkpoint folder (no config.json)")
-        replaced[name] = str(pathlib.Path(path).resolve())
+    try:
+        replaced = parse_checkpoints(args.checkpoint)
+    except ValueError as exc:
+        ap.error(str(exc))
     use_checkpoints(replaced)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -182,7 +182,10 @@ def main(argv=None) -> int:
     if args.seeds[1] > 1000:
         ap.error("--seeds must stay below 1000: the evaluation's held-out seeds start there")
     from . import closed_loop
-    replaced = dict(item.split("=", 1) for item in args.checkpoint)
+    try:
+        replaced = closed_loop.parse_checkpoints(args.checkpoint)
+    except ValueError as exc:
+        ap.error(str(exc))
     closed_loop.use_checkpoints(replaced)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

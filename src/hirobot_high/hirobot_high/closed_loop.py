@@ -75,8 +75,14 @@ def parse_checkpoints(items: list[str]) -> dict[str, str]:
     return replaced
 
 
+def recorded_checkpoint(name: str) -> str:
+    """Where checkpoint ``name`` comes from, as result rows record it: a shipped one relative to the repo
+    (a clone elsewhere resumes the same results), a replacement's absolute path."""
+    return _replaced.get(name, f"checkpoints/{name}")
+
+
 def checkpoint_path(name: str) -> str:
-    return _replaced.get(name, str(ROOT / "checkpoints" / name))
+    return str(ROOT / recorded_checkpoint(name))  # an absolute replacement stays itself
 
 
 def low_checkpoint(domain: str, method: str) -> str:
@@ -84,12 +90,11 @@ def low_checkpoint(domain: str, method: str) -> str:
 
 
 def episode_checkpoints(domain: str, method: str) -> dict:
-    """The checkpoints an episode of ``method`` runs on, as its result row records them: the shipped ones
-    relative to the repo (a clone elsewhere resumes the same results), replacements as given."""
+    """The checkpoints an episode of ``method`` runs on, as its result row records them."""
     names = {"low": low_checkpoint(domain, method)}
     if method in HIGH_CHECKPOINTS:
         names["high"] = HIGH_CHECKPOINTS[method]
-    return {role: _replaced.get(name, f"checkpoints/{name}") for role, name in names.items()}
+    return {role: recorded_checkpoint(name) for role, name in names.items()}
 
 
 # --- scenarios: a prompt and timed interjections, each with what it does to the intent -----------------

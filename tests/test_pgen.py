@@ -163,6 +163,38 @@ def test_told_to_leave_the_only_object_left_the_arm_goes_home():
     assert found["confirmation"] >= 3 and found["none"] >= 3, found
 
 
+def test_interjections_drawn_for_a_moment_are_the_oracles():
+    """``Generator.interjection`` (what the DAgger rollouts ask for at run time) gives each kind's words
+    where they fit, with the intent the oracle reads from them, and None where they do not."""
+    from hirobot_high.intent import HOME
+
+    layout = sample_layout("table_bussing", 1004)  # white take-out container, black spoon, white bowl, blue cup
+    gen = Generator(seed=4)
+    _, prompt = gen.prompt_words(layout, "only_trash")
+    assert prompt in pgen.PROMPTS["table_bussing"]["only_trash"]["plain"] + pgen.PROMPTS["table_bussing"]["only_trash"]["polite"]
+    intent, history = {"base": "bus_all", "ops": []}, [("user", "clean the table")]
+    for kind in pgen.INTERJECTIONS:
+        made = gen.interjection(kind, layout, [], intent, history)
+        if kind in ("correction", "constraint"):  # nothing held yet; constraints are sandwich's
+            assert made is None, kind
+            continue
+        _, words, after, scenario, response, reply, family = made
+        assert family != "casual" and (words or kind == "unclear"), made
+        ok = acceptable_commands(layout, after, [])
+        if kind == "negative":
+            excluded = after["ops"][-1][1]
+            assert after["ops"][-1][0] == "without" and reply == f"Ok, I'll leave the {excluded}."
+            assert not any(excluded in c for c in ok), (excluded, ok)
+        if kind in ("stop", "pause"):
+            assert ok == [HOME], (kind, ok)
+    held = ["pick up the white bowl"]
+    correction = gen.interjection("correction", layout, held, {"base": "only_trash", "ops": []}, history)
+    assert correction[3] == "situated_correction" and acceptable_commands(layout, correction[2], held) == \
+        ["put the bowl in the bussing box"]
+    with pytest.raises(ValueError, match="no interjection kind 'shout'"):
+        gen.interjection("shout", layout, [], intent, history)
+
+
 def test_held_out_families_never_reach_training():
     gen = Generator(seed=3, held_out=("casual",))
     train = [ex for d in DOMAINS for _, _, exs in walk(gen, d) for ex in exs]

@@ -268,13 +268,20 @@ def flat_words(ep: Episode, generator: Generator, per_segment: int = 4) -> list[
     return out
 
 
-def overview_frames(ep: Episode, indices, size: int) -> dict:
-    """{(episode name, frame index): (3, size, size) uint8} of the episode's overview camera."""
+def chw_frame(image: np.ndarray, size: int) -> np.ndarray:
+    """An (H, W, 3) uint8 image -> (3, size, size) uint8, resized the one way every frame the model
+    reads is (area averaging: demo frames, rollouts, live images)."""
     import cv2
 
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
+    return np.ascontiguousarray(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1))
+
+
+def overview_frames(ep: Episode, indices, size: int) -> dict:
+    """{(episode name, frame index): (3, size, size) uint8} of the episode's overview camera."""
     frames = ep.images[OVERVIEW_CAMERA[ep.domain]]
-    return {(ep.name, i): cv2.resize(frames[i], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1).copy()
-            for i in sorted(set(indices))}
+    return {(ep.name, i): chw_frame(frames[i], size) for i in sorted(set(indices))}
 
 
 def frame_state(ep: Episode, frame: int) -> np.ndarray:
@@ -321,12 +328,7 @@ def demo_conversations(demos, domains, size: int, generator: Generator, syntheti
 
 def image_tensor(image: np.ndarray, size: int) -> torch.Tensor:
     """A live (H, W, 3) uint8 image -> (1, 3, size, size) float in [0, 1]."""
-    import cv2
-
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
-    img = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(img.transpose(2, 0, 1).copy()).float().div_(255.0)[None]
+    return torch.from_numpy(chw_frame(image, size)).float().div_(255.0)[None]
 
 
 def encode_turns(turns: list, cfg: HiVLMConfig) -> dict:

@@ -26,6 +26,7 @@ SCENARIOS = ("task_prompt", "implicit_request", "specific_constraint", "multi_st
              "situated_correction", "addition", "stop", "pause", "continue", "unclear")
 RESPONSES = ("confirmation", "clarification", "error_handling", "none")
 FAMILIES = ("plain", "polite", "casual")
+INTERJECTIONS = ("negative", "addition", "stop", "pause", "continue", "unclear", "constraint", "correction")
 
 
 @dataclass
@@ -329,7 +330,8 @@ class Generator:
     def families(self, evaluation: bool) -> list:
         return sorted(self.held_out) if evaluation else [f for f in FAMILIES if f not in self.held_out]
 
-    def _say(self, table: dict, evaluation: bool, **fmt) -> tuple[str, str]:
+    def say(self, table: dict, evaluation: bool, **fmt) -> tuple[str, str]:
+        """(family, words) from a phrasing table, in one of the families ``evaluation`` allows."""
         fam = self.rng.choice([f for f in self.families(evaluation) if table.get(f)])
         return fam, self.rng.choice(table[fam]).format(**fmt)
 
@@ -346,6 +348,23 @@ class Generator:
                 if len(remaining_steps(layout, spec, done)) == len(remaining_steps(layout, spec, [])) - len(done):
                     out.append(base)
         return sorted(set(out))
+
+    def prompt_words(self, layout: Layout, base: str, evaluation: bool = False, item: str | None = None) -> tuple[str, str]:
+        """(family, words) of a prompt that asks for the base task ``base``; ``item`` names an
+        ``items:`` task's item (default: the catalog's name in ``base``)."""
+        return self.say(PROMPTS[layout.domain][self._key(layout, base)], evaluation, item=base[6:] if item is None else item)
+
+    def interjection(self, kind: str, layout: Layout, done: list, intent: dict, history: list, evaluation: bool = False):
+        """User words of ``kind`` (``INTERJECTIONS``) for this moment, drawn as the training conversations
+        draw them: (turns before them or None, words, intent after them, scenario, response, reply,
+        family), or None where words of that kind do not fit it (nothing left to exclude, no dish held)."""
+        if kind not in INTERJECTIONS:
+            raise ValueError(f"no interjection kind {kind!r}; the kinds are {', '.join(INTERJECTIONS)}")
+        if kind == "correction":
+            return self._correction(layout, done, evaluation)
+        return {"negative": self._negative, "addition": self._addition, "stop": self._stop, "pause": self._pause,
+                "continue": self._continue, "unclear": self._unclear,
+                "constraint": self._constraint}[kind](layout, done, intent, history, evaluation)
 
     def _example(self, layout, turns, intent, done, scenario, response, family, utterance) -> Example | None:
         try:
@@ -365,7 +384,7 @@ class Generator:
         item = base[6:]
         if base.startswith("items:"):
             item = _alias(layout, select(layout, item)[0], rng, evaluation) or item
-        fam, text = self._say(PROMPTS[layout.domain][self._key(layout, base)], evaluation, item=item)
+        fam, text = self.prompt_words(layout, base, evaluation, item)
         intent = {"base": base, "ops": []}
         scenario = scenario_of_prompt(layout.domain, base)
         history = [("user", text)]
@@ -444,7 +463,7 @@ class Generator:
         else:
             obj = self.rng.choice(left)
         thing = _thing(layout, obj, self.rng, evaluation)
-        fam, words = self._say(NEGATIVE, evaluation, thing=thing)
+        fam, words = self.say(NEGATIVE, evaluation, thing=thing)
         return None, words, _op(intent, "without", thing), "negative_task", "confirmation", f"Ok, I'll leave the {thing}.", fam
 
     def _addition(self, layout, done, intent, history, evaluation):
@@ -456,34 +475,34 @@ class Generator:
         absent = [k.name for k in kinds(layout.domain) if k.name not in {o.kind for o in layout.objects} and k.category != "bread"]
         if absent and (not others or self.rng.random() < 0.3):
             thing = self.rng.choice(absent)
-            fam, words = self._say(ADDITION, evaluation, thing=thing)
+            fam, words = self.say(ADDITION, evaluation, thing=thing)
             where = {"table_bussing": "on the table", "sandwich": "left", "grocery": "on the shelf"}[layout.domain]
             return None, words, intent, "addition", "error_handling", f"Sorry, there is no {thing} {where}.", fam
         if not others:
             return None
         obj = self.rng.choice(others)
         thing = _thing(layout, obj, self.rng, evaluation)
-        fam, words = self._say(ADDITION, evaluation, thing=thing)
+        fam, words = self.say(ADDITION, evaluation, thing=thing)
         return None, words, _op(intent, "add", thing), "addition", "confirmation", f"Ok, I'll get the {thing} too.", fam
 
     def _stop(self, layout, done, intent, history, evaluation):
-        fam, words = self._say(STOP, evaluation)
+        fam, words = self.say(STOP, evaluation)
         reply = {"table_bussing": "Ok, I'll stop here.", "sandwich": "Ok, I'll finish the sandwich now.",
                  "grocery": "Ok, let's go to the checkout."}[layout.domain]
         return None, words, _op(intent, "finish"), "stop", "confirmation", reply, fam
 
     def _pause(self, layout, done, intent, history, evaluation):
-        fam, words = self._say(PAUSE, evaluation)
+        fam, words = self.say(PAUSE, evaluation)
         return None, words, _op(intent, "pause"), "pause", "confirmation", "Ok, I'm waiting.", fam
 
     def _continue(self, layout, done, intent, history, evaluation):
-        _, wait = self._say(PAUSE, evaluation)
+        _, wait = self.say(PAUSE, evaluation)
         before = history + [("user", wait), ("robot", "Ok, I'm waiting."), ("command", "go back to home position")]
-        fam, words = self._say(CONTINUE, evaluation)
+        fam, words = self.say(CONTINUE, evaluation)
         return before, words, _op(_op(intent, "pause"), "resume"), "continue", "confirmation", "Ok, continuing.", fam
 
     def _unclear(self, layout, done, intent, history, evaluation):
-        fam, words = self._say(UNCLEAR, evaluation)
+        fam, words = self.say(UNCLEAR, evaluation)
         return None, words, intent, "unclear", "clarification", CLARIFY, fam
 
     def _correction(self, layout, done, evaluation):
@@ -492,9 +511,9 @@ class Generator:
         if layout.domain != "table_bussing" or held is None or layout.object(held).kind_info.category == "trash" \
                 or "only_trash" not in self.prompts(layout, done[:-1]):
             return None
-        pfam, prompt = self._say(PROMPTS["table_bussing"]["only_trash"], evaluation)
+        pfam, prompt = self.say(PROMPTS["table_bussing"]["only_trash"], evaluation)
         before = [("user", prompt), ("robot", confirm_prompt("only_trash"))] + [("command", c) for c in done]
-        fam, words = self._say(CORRECTION, evaluation)
+        fam, words = self.say(CORRECTION, evaluation)
         kind = layout.object(held).kind
         return (before, words, {"base": "only_trash", "ops": [["correct_held"]]}, "situated_correction", "error_handling",
                 f"Sorry, the {kind} is not trash. I'll put it in the bussing box.", fam)
@@ -508,5 +527,5 @@ class Generator:
         if not options or not left:
             return None
         what = self.rng.choice(options)
-        fam, words = self._say(CONSTRAINTS[what], evaluation)
+        fam, words = self.say(CONSTRAINTS[what], evaluation)
         return None, words, _op(intent, "without", what), "specific_constraint", "confirmation", f"Ok, no {what} then.", fam

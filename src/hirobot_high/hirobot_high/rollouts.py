@@ -35,10 +35,13 @@ import zipfile
 import numpy as np
 
 from .configuration_hi_vlm import HiVLMConfig
+from .data import chw_frame
 from .intent import IntentError
-from .pgen import CONTINUE, PROMPTS, Example, Generator, confirm_prompt, scenario_of_prompt
+from .pgen import CONTINUE, Example, Generator, confirm_prompt, scenario_of_prompt
 
-INTERJECTIONS = ("negative", "addition", "stop", "pause", "unclear", "correction")
+# what may come at a random time: pgen.INTERJECTIONS less "continue" (it answers a pause: resume below)
+# and "constraint" (sandwich only)
+DRAWN = ("negative", "addition", "stop", "pause", "unclear", "correction")
 
 
 def draw_scenario(domain: str, layout, rng: random.Random, max_seconds: float):
@@ -47,17 +50,13 @@ def draw_scenario(domain: str, layout, rng: random.Random, max_seconds: float):
     p_gen answers them with and to its scenario and response type."""
     gen = Generator(seed=rng.randrange(2**31))
     base = rng.choice(gen.prompts(layout, []))
-    table = PROMPTS[domain][gen._key(layout, base)]
-    _, prompt = gen._say(table, False, item=base[6:])
+    _, prompt = gen.prompt_words(layout, base)
     replies = {prompt: (confirm_prompt(base), scenario_of_prompt(domain, base), "confirmation")}
-    kinds = INTERJECTIONS + (("constraint",) if domain == "sandwich" else ())
-    makers = {"negative": gen._negative, "addition": gen._addition, "stop": gen._stop, "pause": gen._pause,
-              "unclear": gen._unclear, "correction": lambda layout, done, intent, history, ev: gen._correction(layout, done, ev),
-              "constraint": gen._constraint}
+    kinds = DRAWN + (("constraint",) if domain == "sandwich" else ())
 
     def make(kind, done, intent, turns):
         try:
-            made = makers[kind](layout, done, intent, turns, False)
+            made = gen.interjection(kind, layout, done, intent, turns)
         except IntentError:  # words that cannot apply now (nothing left to exclude after "that's all")
             return None
         if made is None:
@@ -83,7 +82,7 @@ def draw_scenario(domain: str, layout, rng: random.Random, max_seconds: float):
     def resume(done, intent, turns):
         if not intent["ops"] or intent["ops"][-1] != ["pause"]:
             return None
-        _, words = gen._say(CONTINUE, False)
+        _, words = gen.say(CONTINUE, False)
         replies[words] = ("Ok, continuing.", "continue", "confirmation")
         return words, [["resume"]]
 
@@ -99,8 +98,6 @@ def draw_scenario(domain: str, layout, rng: random.Random, max_seconds: float):
 
 def collect_episode(domain: str, seed: int, out: str, max_seconds: float, image_size: int) -> int:
     """Run one training-seed episode of the hierarchy and write its labelled decisions; their count."""
-    import cv2
-
     from hirobot_sim.scene import sample_layout
 
     from . import closed_loop
@@ -117,7 +114,7 @@ def collect_episode(domain: str, seed: int, out: str, max_seconds: float, image_
         examples.append(Example(domain, seed, turns, command, reply, kind or "rollout", response, "plain",
                                 intent, list(done), episode=f"rollout_{domain}_{seed:05d}", frame=len(examples),
                                 acceptable=list(ok)))
-        images.append(cv2.resize(image, (image_size, image_size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1))
+        images.append(chw_frame(image, image_size))
         states.append(np.asarray(state, np.float32))
 
     row = closed_loop.run_episode(domain, "hi_robot", "rollout", seed, max_seconds, scenario=scenario,
@@ -144,8 +141,6 @@ def _job(args):
 
 def load_rollouts(folder, size: int) -> tuple[list, dict, dict]:
     """(examples, frames, states) of a rollout folder, keyed like data.demo_conversations' ones."""
-    import cv2
-
     examples, frames, states = [], {}, {}
     for meta_path in sorted(pathlib.Path(folder).glob("*.json")):
         try:
@@ -160,9 +155,7 @@ def load_rollouts(folder, size: int) -> tuple[list, dict, dict]:
                              "and run hirobot_high.rollouts again to collect it anew") from None
         for ex in episode:
             img = imgs[ex.frame]
-            if img.shape[1] != size:
-                img = cv2.resize(img.transpose(1, 2, 0), (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
-            frames[(ex.episode, ex.frame)] = np.ascontiguousarray(img)
+            frames[(ex.episode, ex.frame)] = img if img.shape[1] == size else chw_frame(img.transpose(1, 2, 0), size)
             states[(ex.episode, ex.frame)] = sts[ex.frame]
             examples.append(ex)
     return examples, frames, states

@@ -167,6 +167,39 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert summary["per_skill_kind"]["pick"] == 0.0 and summary["task_progress"] == 0.0
 
 
+def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
+    """``--workers`` gives the episodes one process each and the same results as one process; an
+    interrupted ``--out`` resumes with the seeds it lacks; another run's or a broken file is refused
+    and left as it was."""
+    from hirobot_low import evaluate
+
+    ckpt = str(save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt"))
+    common = ["--domain", "table_bussing", "--checkpoint", ckpt, "--time-scale", "0.05"]
+    out = tmp_path / "eval.json"
+    assert evaluate.main(common + ["--episodes", "2", "--workers", "2", "--out", str(out)]) == 0
+    first = json.loads(out.read_text())
+    assert [ep["seed"] for ep in first["episodes"]] == [1000, 1001]
+    assert evaluate.main(common + ["--episodes", "3", "--out", str(out)]) == 0
+    assert "2 episodes there, 1 to run" in capsys.readouterr().err
+    resumed = json.loads(out.read_text())
+    assert [ep["seed"] for ep in resumed["episodes"]] == [1000, 1001, 1002]
+    assert resumed["episodes"][:2] == first["episodes"]  # kept, not run again
+    alone = tmp_path / "alone.json"  # one process, the same seeds: the same episodes
+    assert evaluate.main(common + ["--episodes", "3", "--workers", "1", "--out", str(alone)]) == 0
+    assert json.loads(alone.read_text())["episodes"] == resumed["episodes"]
+    assert resumed["summary"]["per_skill"] == evaluate.summarize(resumed["episodes"])["per_skill"]
+
+    other = str(save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt"))  # new weights, same path
+    before = out.read_bytes()
+    assert evaluate.main(common[:3] + [other] + common[4:] + ["--episodes", "3", "--out", str(out)]) == 2
+    assert "holds another run" in capsys.readouterr().err and out.read_bytes() == before
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"episodes": [')
+    assert evaluate.main(common + ["--out", str(broken)]) == 2
+    assert "is not a low-level evaluation result" in capsys.readouterr().err
+    assert broken.read_text() == '{"episodes": ['
+
+
 def test_shuffled_order_keeps_pairs_and_bread_in_place():
     from hirobot_low.evaluate import shuffled
     from hirobot_sim.expert import plan

@@ -8,15 +8,21 @@ skill's goal holds or its time runs out, then the next command follows. Reports 
 every demo): a high level may ask for any remaining object, so this measures whether the policy
 follows the command rather than the demos' habit.
 
-  python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20
+  python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20 \\
+      --workers 2 --out eval_heldout.json
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import hashlib
 import json
+import multiprocessing
+import os
+import pathlib
 import sys
+import time
 
 import numpy as np
 import torch
@@ -144,6 +150,48 @@ def summarize(episodes: list) -> dict:
             "per_skill": {k: f"{v[0]}/{v[1]}" for k, v in sorted(per_label.items())}}
 
 
+_runner: LowLevelRunner | None = None  # one per worker process, built once (pool initializer)
+
+
+def _start_worker(checkpoint: str) -> None:
+    global _runner
+    _runner = LowLevelRunner(checkpoint)
+
+
+def _job(args):
+    domain, seed, shuffle_order, time_scale = args
+    return run_episode(_runner, domain, seed, time_scale=time_scale, shuffle_order=shuffle_order)
+
+
+def read_results(path: pathlib.Path, run: dict) -> list:
+    """The episodes already in an ``--out`` file of this same run (checkpoint and its weights, domain, protocol), to
+    resume; [] when there is none. ValueError for a file of another run or not one of ours."""
+    if not path.exists():
+        return []
+    try:
+        done = json.loads(path.read_text())
+        episodes, recorded = done["episodes"], done.get("run")
+        if not all(isinstance(ep, dict) and {"seed", "progress", "skills"} <= ep.keys() for ep in episodes):
+            raise ValueError("an episode without its seed, progress or skills")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path} is not a low-level evaluation result ({exc}); move it away or pick another --out") from None
+    if recorded != run:
+        raise ValueError(f"{path} holds another run ({recorded}, this one is {run}): resuming it would mix "
+                         "the two; pick another --out")
+    return episodes
+
+
+def write_results(path: pathlib.Path, run: dict, episodes: list) -> dict:
+    """Rewrite ``path`` whole (atomically) with the episodes so far, in seed order, and their summary
+    (over every episode in the file: a resumed run with more seeds adds to it)."""
+    episodes = sorted(episodes, key=lambda ep: ep["seed"])
+    summary = summarize(episodes)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps({"summary": summary, "run": run, "episodes": episodes}, indent=2))
+    os.replace(tmp, path)
+    return summary
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", required=True)
@@ -151,20 +199,37 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=1000)
     ap.add_argument("--shuffle-order", action="store_true", help="objects in a random order, not the plan's")
-    ap.add_argument("--out", help="write per-episode results and the summary as JSON here")
+    ap.add_argument("--time-scale", type=float, default=1.0, help="shortens every skill's time limit (smoke runs)")
+    ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
+    ap.add_argument("--out", help="per-episode results and the summary as JSON, rewritten after every episode; "
+                                  "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)
-    runner = LowLevelRunner(args.checkpoint)
-    episodes = []
-    for i, seed in enumerate(range(args.first_seed, args.first_seed + args.episodes)):
-        episodes.append(run_episode(runner, args.domain, seed, shuffle_order=args.shuffle_order))
-        ok = sum(s["success"] for s in episodes[-1]["skills"])
-        print(f"[{i + 1}/{args.episodes}] seed {seed} {episodes[-1]['task']}: progress {episodes[-1]['progress']:.2f}, "
-              f"skills {ok}/{len(episodes[-1]['skills'])}", file=sys.stderr, flush=True)
-    summary = summarize(episodes)
-    print(json.dumps(summary, indent=2))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"summary": summary, "episodes": episodes}, f, indent=2)
+    LowLevelRunner(args.checkpoint)  # a missing or mismatched checkpoint fails here, before any worker starts
+    weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]
+    run = {"domain": args.domain, "checkpoint": str(pathlib.Path(args.checkpoint).resolve()), "weights": weights,
+           "shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
+    out = pathlib.Path(args.out) if args.out else None
+    try:
+        episodes = read_results(out, run) if out else []
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    have = {ep["seed"] for ep in episodes}
+    jobs = [(args.domain, s, args.shuffle_order, args.time_scale) for s in seeds if s not in have]
+    if have:
+        print(f"resuming {out}: {len(have)} episodes there, {len(jobs)} to run", file=sys.stderr)
+    t0 = time.monotonic()
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), _start_worker, (args.checkpoint,)) as pool:
+        for i, ep in enumerate(pool.imap_unordered(_job, jobs), 1):
+            episodes.append(ep)
+            if out:
+                write_results(out, run, episodes)
+            ok = sum(s["success"] for s in ep["skills"])
+            eta = (len(jobs) - i) * (time.monotonic() - t0) / i / 60
+            print(f"[{i}/{len(jobs)}] seed {ep['seed']} {ep['task']}: progress {ep['progress']:.2f}, "
+                  f"skills {ok}/{len(ep['skills'])}  eta {eta:.0f} min", file=sys.stderr, flush=True)
+    print(json.dumps(write_results(out, run, episodes) if out else summarize(episodes), indent=2))
     return 0
 
 

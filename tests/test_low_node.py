@@ -165,6 +165,11 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert ep["skills"][1]["kind"] == "place" and ep["skills"][1].get("skipped")  # nothing held, nothing placed
     summary = summarize([ep])
     assert summary["per_skill_kind"]["pick"] == 0.0 and summary["task_progress"] == 0.0
+    # retried from home, each missed pick's second attempt waits for the home skill's time (3 s, scaled)
+    homed = run_episode(runner, "table_bussing", 1000, task="only_trash", time_scale=0.1, home_between_attempts=True)
+    assert [s["label"] for s in homed["skills"]] == [s["label"] for s in ep["skills"]]
+    picks = sum(s["kind"] == "pick" for s in ep["skills"])
+    assert abs(homed["sim_seconds"] - ep["sim_seconds"] - picks * 0.3) < 0.05, (homed["sim_seconds"], ep["sim_seconds"])
 
 
 def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):

@@ -27,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import base_at, plan
+from hirobot_sim.expert import HOME_STEP, base_at, plan
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -101,8 +101,10 @@ def shuffled(steps: list, rng: np.random.Generator) -> list:
 
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
-                time_scale: float = 1.0, shuffle_order: bool = False) -> dict:
+                time_scale: float = 1.0, shuffle_order: bool = False, home_between_attempts: bool = False) -> dict:
     """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit.
+    ``home_between_attempts``: a missed pick is retried after "go back to home position" (from the
+    pose the demos start a pick from), not from where the miss left the arm.
     The flow's noise is seeded by the episode's seed, so a rerun repeats it."""
     torch.manual_seed(seed)
     world = World(domain, seed)
@@ -120,7 +122,9 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
             skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": False, "skipped": True})
             continue
         # like a person commanding the robot, the oracle repeats a pick that did not take
-        for _ in range(PICK_ATTEMPTS if kind == "pick" else 1):
+        for attempt in range(PICK_ATTEMPTS if kind == "pick" else 1):
+            if attempt and home_between_attempts:
+                _execute(runner, world, HOME_STEP, time_scale)
             done = _execute(runner, world, step, time_scale)
             if done:
                 break
@@ -128,9 +132,10 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
         failed_pick = step[2] if kind == "pick" and not done else None
         skills.append({"label": label, "kind": kind, "what": _what(world, step), "success": bool(done)})
     result = score_world(spec, world)
+    seconds = round(float(world.data.time), 2)
     world.close()
     return {"seed": seed, "task": task, "progress": result.progress, "violations": len(result.violations),
-            "skills": skills}
+            "skills": skills, "sim_seconds": seconds}
 
 
 def summarize(episodes: list) -> dict:
@@ -159,8 +164,8 @@ def _start_worker(checkpoint: str) -> None:
 
 
 def _job(args):
-    domain, seed, shuffle_order, time_scale = args
-    return run_episode(_runner, domain, seed, time_scale=time_scale, shuffle_order=shuffle_order)
+    domain, seed, protocol = args
+    return run_episode(_runner, domain, seed, **protocol)
 
 
 def read_results(path: pathlib.Path, run: dict) -> list:
@@ -200,14 +205,19 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=1000)
     ap.add_argument("--shuffle-order", action="store_true", help="objects in a random order, not the plan's")
     ap.add_argument("--time-scale", type=float, default=1.0, help="shortens every skill's time limit (smoke runs)")
+    ap.add_argument("--home-between-attempts", action="store_true",
+                    help="retry a missed pick from the home pose, not from where the miss left the arm")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
     ap.add_argument("--out", help="per-episode results and the summary as JSON, rewritten after every episode; "
                                   "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)
     LowLevelRunner(args.checkpoint)  # a missing or mismatched checkpoint fails here, before any worker starts
     weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]
+    protocol = {"shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
+    if args.home_between_attempts:  # recorded only where used: files from before it resume
+        protocol["home_between_attempts"] = True
     run = {"domain": args.domain, "checkpoint": str(pathlib.Path(args.checkpoint).resolve()), "weights": weights,
-           "shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
+           **protocol}
     out = pathlib.Path(args.out) if args.out else None
     try:
         episodes = read_results(out, run) if out else []
@@ -216,7 +226,7 @@ def main(argv=None) -> int:
         return 2
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     have = {ep["seed"] for ep in episodes}
-    jobs = [(args.domain, s, args.shuffle_order, args.time_scale) for s in seeds if s not in have]
+    jobs = [(args.domain, s, protocol) for s in seeds if s not in have]
     if have:
         print(f"resuming {out}: {len(have)} episodes there, {len(jobs)} to run", file=sys.stderr)
     t0 = time.monotonic()

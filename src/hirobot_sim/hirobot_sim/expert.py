@@ -293,6 +293,9 @@ def pose_at(pose, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1):
         (np.abs(np.angle(np.exp(1j * (pose[..., 2] - stop[2])))) < tolerance_rad)
 
 
+HOME_STEP = ("go back to home position", "home")
+
+
 def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
     """The oracle's skill sequence for a task: [(label, kind, args...)], kinds pick/place/drive/home.
     Needs only the layout, so language generation can plan without a simulation."""
@@ -310,7 +313,7 @@ def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
         steps.append((place_label(layout, obj_id, dest, first_bread), "place", obj_id, dest))
         if layout.object(obj_id).kind == "bread":
             first_bread = False
-    steps.append(("go back to home position", "home"))
+    steps.append(HOME_STEP)
     return steps
 
 

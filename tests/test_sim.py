@@ -123,6 +123,31 @@ def test_expert_completes_a_task(domain):
     assert all(0.3 <= d <= 8.0 for d in durations), durations
 
 
+def test_expert_never_does_a_demo_with_the_wrist_rolled_over():
+    """Table bussing seed 369: solved from home, the first hover put the wrist roll at its -3.1 limit
+    and the whole demo was done that way (its actions hundreds of the roll's standard deviations off
+    every other demo's, the spikes in a training run's loss). The roll stays near 0, the demo succeeds."""
+    from hirobot_sim import expert as E
+
+    world = World("table_bussing", 369, render=False)
+    spec = make_task(world.layout, "color:reddish")
+    solved = []
+    solve = E.solve_ik
+
+    def spy(*args, **kwargs):
+        solved.append(solve(*args, **kwargs))
+        return solved[-1]
+
+    E.solve_ik = spy
+    try:
+        E.run_task(world, spec, rng=np.random.default_rng(369))
+    finally:
+        E.solve_ik = solve
+    assert score_world(spec, world).success
+    assert solved and max(abs(q[E.WRIST_ROLL]) for q in solved) < 0.5
+    assert abs(world.state()[E.WRIST_ROLL]) < 0.5
+
+
 def test_episode_round_trip_and_cache(tmp_path):
     from hirobot_sim.episodes import DemoDataset, load_episode, record_episode
 

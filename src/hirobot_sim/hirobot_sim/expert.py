@@ -25,19 +25,47 @@ class IKError(RuntimeError):
     pass
 
 
+CANONICAL_SEED = np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0])  # elbow up, wrist unrolled: where home is solved from
+WRIST_ROLL = 4  # j5, about the forearm's x axis
+
+
 def solve_ik(world: World, arm: int, target: np.ndarray, yaw: float | None = None,
              seed: np.ndarray | None = None, iters: int = 200) -> np.ndarray:
     """Joint angles that put arm ``arm``'s grip site at ``target`` pointing down (hand x along ``yaw``).
 
-    Damped least squares on a scratch copy of the state, so the simulation is not touched.
+    Damped least squares on a scratch copy of the state, so the simulation is not touched. Pointing
+    down needs no wrist roll, so a solution with the roll pinned at its limit is a flip (table bussing
+    seed 369: 0 -> -3.1 on the way to a hover, and the whole demo done flipped, with actions 500 of the
+    roll's standard deviations off every other demo's); it is solved again with the roll held at 0.
+    (The hand's yaw, the last joint, does end at its limit in good solutions.)
     """
+    q0 = np.array(seed if seed is not None else world.data.ctrl[world.arm_ctrl[arm]], dtype=np.float64)
+    q = _damped_least_squares(world, arm, target, yaw, q0, iters)
+    if _roll_flipped(world, arm, q):
+        q0[WRIST_ROLL] = 0.0
+        q = _damped_least_squares(world, arm, target, yaw, q0, iters, hold_roll=True)
+    return q
+
+
+def _joint_ids(world: World, arm: int) -> list[int]:
+    return [world.model.joint(f"{world.arms[arm]}j{i}").id for i in range(1, ARM_JOINTS + 1)]
+
+
+def _roll_flipped(world: World, arm: int, q: np.ndarray) -> bool:
+    lo, hi = world.model.jnt_range[_joint_ids(world, arm)[WRIST_ROLL]]
+    return not lo + 1e-6 < q[WRIST_ROLL] < hi - 1e-6
+
+
+def _damped_least_squares(world: World, arm: int, target: np.ndarray, yaw: float | None, q: np.ndarray,
+                          iters: int, hold_roll: bool = False) -> np.ndarray:
     m = world.model
     d = mujoco.MjData(m)
     d.qpos[:] = world.data.qpos
     adr = world.arm_qpos[arm]
-    dofs = np.array([m.jnt_dofadr[m.joint(f"{world.arms[arm]}j{i}").id] for i in range(1, ARM_JOINTS + 1)])
-    lo, hi = m.jnt_range[[m.joint(f"{world.arms[arm]}j{i}").id for i in range(1, ARM_JOINTS + 1)]].T
-    q = np.array(seed if seed is not None else world.data.ctrl[world.arm_ctrl[arm]], dtype=np.float64)
+    ids = _joint_ids(world, arm)
+    dofs = m.jnt_dofadr[ids]
+    lo, hi = m.jnt_range[ids].T
+    q = q.copy()
     site = world.grip_site[arm]
     jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     x_goal = None if yaw is None else np.array([np.cos(yaw), np.sin(yaw), 0.0])
@@ -54,6 +82,8 @@ def solve_ik(world: World, arm: int, target: np.ndarray, yaw: float | None = Non
             return q
         mujoco.mj_jacSite(m, d, jacp, jacr, site)
         J = np.vstack([jacp[:, dofs], jacr[:, dofs]])
+        if hold_roll:
+            J[:, WRIST_ROLL] = 0.0
         e = np.concatenate([e_pos, 0.3 * e_rot])
         dq = J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(6), e)
         q = np.clip(q + np.clip(dq, -0.3, 0.3), lo, hi)
@@ -74,9 +104,8 @@ def home_target(world: World, arm: int) -> np.ndarray:
 
 def home_configuration(world: World, arm: int) -> np.ndarray:
     mujoco.mj_kinematics(world.model, world.data)
-    seed = np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0])
     yaw = np.arctan2(*(world.data.xmat[world.model.body(f"{world.arms[arm]}base").id].reshape(3, 3)[[1, 0], 0]))
-    return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=seed)
+    return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=CANONICAL_SEED)
 
 
 def _min_jerk(n: int) -> np.ndarray:
@@ -253,7 +282,7 @@ def home_configuration_now(world: World, arm: int) -> np.ndarray:
     try:
         return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=world.data.ctrl[world.arm_ctrl[arm]].copy())
     except IKError:  # from a contorted pose, start over from the canonical seed
-        return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0]))
+        return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=CANONICAL_SEED)
 
 
 # --- whole tasks ---------------------------------------------------------------------------------

@@ -46,6 +46,23 @@ def test_samples_pad_the_chunk_past_the_episode_end(demos):
     assert first["action_valid"].all() and torch.equal(first["actions"], torch.from_numpy(ep.action[:10]))
 
 
+def test_a_demo_whose_actions_lie_far_off_the_rest_is_named(demos):
+    """A flipped wrist in one demo (actions ~500 standard deviations off) dominated the loss of every
+    batch it was in; the samples name such an episode's seed."""
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset
+
+    ds = DemoDataset(demos)
+    eps = [ds.episode(i) for i in range(len(ds))]
+    cfg = FlowVLAConfig(**TINY)
+    data = ChunkSamples(eps, cfg, {lab: torch.zeros(384) for ep in eps for lab in set(ep.labels)})
+    stats = data.statistics()
+    assert data.outliers(stats["action_mean"], stats["action_std"]) == []
+    data.actions[1][40:120, 4] -= 3.1  # the wrist roll of the second demo rolled over for a while
+    flagged = data.outliers(stats["action_mean"], stats["action_std"])
+    assert [seed for seed, _ in flagged] == [eps[1].seed] and flagged[0][1] > 50
+
+
 def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(demos):
     import collections
 

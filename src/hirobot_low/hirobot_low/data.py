@@ -113,20 +113,32 @@ class ChunkSamples(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def _chunk_targets(self, e: int) -> np.ndarray:
+        """(K * H, A) the action chunks of episode e at every 5th step; relative dims as offsets a[k+h] - s[k]."""
+        acts, st, rel = self.actions[e], self.states[e], list(self.cfg.relative_action_dims)
+        ks = np.arange(0, len(acts), 5)
+        idx = np.minimum(ks[:, None] + np.arange(self.cfg.horizon)[None], len(acts) - 1)  # (K, H)
+        chunk = acts[idx].copy()                                                            # (K, H, A)
+        chunk[..., rel] -= st[ks][:, None, rel]
+        return chunk.reshape(-1, acts.shape[1])
+
     def statistics(self) -> dict:
         """Normalization of the model's targets: relative dims are chunk offsets a[k+h] - s[k]."""
         states = np.concatenate(self.states)
-        rel = list(self.cfg.relative_action_dims)
-        targets = []
-        for acts, st in zip(self.actions, self.states):
-            ks = np.arange(0, len(acts), 5)
-            idx = np.minimum(ks[:, None] + np.arange(self.cfg.horizon)[None], len(acts) - 1)  # (K, H)
-            chunk = acts[idx].copy()                                  # (K, H, A)
-            chunk[..., rel] -= st[ks][:, None, rel]
-            targets.append(chunk.reshape(-1, acts.shape[1]))
-        targets = np.concatenate(targets)
+        targets = np.concatenate([self._chunk_targets(e) for e in range(len(self.actions))])
         return {"state_mean": states.mean(0), "state_std": states.std(0), "action_mean": targets.mean(0),
                 "action_std": targets.std(0)}
+
+    def outliers(self, action_mean, action_std, limit: float = 50.0) -> list[tuple[int, float]]:
+        """(seed, how many standard deviations) of the episodes whose actions lie more than ``limit``
+        standard deviations from the mean under this normalization: one such demo (a flipped wrist,
+        ~500) dominated the flow loss of every batch it was in."""
+        out = []
+        for e in range(len(self.actions)):
+            z = float(np.abs((self._chunk_targets(e) - action_mean) / np.maximum(action_std, 1e-6)).max())
+            if z > limit:
+                out.append((self.seeds[e], round(z)))
+        return out
 
     def command_text(self, e: int, k: int) -> str:
         """The command of step k: its skill label or, in ``words_share`` of the samples, user words."""

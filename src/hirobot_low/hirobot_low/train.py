@@ -130,13 +130,17 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     skills = sorted({lab for labels in data.labels for lab in labels})
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
+    if args.init and not (out / "train_state.pt").is_file():
+        new = init_from(model, cfg, args.init, args.domain)
+        print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
+    if rank == 0:  # under the normalization trained with, the init's where it has one
+        for seed, z in data.outliers(model.action_mean.numpy(), model.action_std.numpy()):
+            print(f"warning: the {args.domain} episode of seed {seed} has actions {z} standard deviations from the "
+                  "mean: a broken demo? (its samples would dominate the loss of every batch they are in)", file=sys.stderr)
     if args.posed_grounding:
         posed = PosedGroundingSamples(args.domain, sorted(set(data.seeds)), np.concatenate(data.states), cfg,
                                       embed_labels, args.posed_grounding, seed=args.seed + rank)
         data = Mixed(data, posed, args.posed_share)
-    if args.init and not (out / "train_state.pt").is_file():
-        new = init_from(model, cfg, args.init, args.domain)
-        print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
         print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "

@@ -123,7 +123,7 @@ def test_expert_completes_a_task(domain):
     assert all(0.3 <= d <= 8.0 for d in durations), durations
 
 
-def test_expert_never_does_a_demo_with_the_wrist_rolled_over():
+def test_expert_never_does_a_demo_with_the_wrist_rolled_over(monkeypatch):
     """Table bussing seed 369: solved from home, the first hover put the wrist roll at its -3.1 limit
     and the whole demo was done that way (its actions hundreds of the roll's standard deviations off
     every other demo's, the spikes in a training run's loss). The roll stays near 0, the demo succeeds."""
@@ -138,11 +138,8 @@ def test_expert_never_does_a_demo_with_the_wrist_rolled_over():
         solved.append(solve(*args, **kwargs))
         return solved[-1]
 
-    E.solve_ik = spy
-    try:
-        E.run_task(world, spec, rng=np.random.default_rng(369))
-    finally:
-        E.solve_ik = solve
+    monkeypatch.setattr(E, "solve_ik", spy)
+    E.run_task(world, spec, rng=np.random.default_rng(369))
     assert score_world(spec, world).success
     assert solved and max(abs(q[E.WRIST_ROLL]) for q in solved) < 0.5
     assert abs(world.state()[E.WRIST_ROLL]) < 0.5

@@ -99,6 +99,35 @@ def test_loss_decreases_on_a_tiny_overfit_set_and_depends_on_the_words():
     assert np.mean(losses[-10:]) < 0.1 * np.mean(losses[:10]), (losses[:3], losses[-3:])
 
 
+def test_utterances_are_decoded_inside_p_gens_replies(tmp_path):
+    """Untrained, free decoding writes word salad; constrained, every utterance is one of p_gen's replies
+    (or nothing), written as p_gen writes it."""
+    from hirobot_high.data import token_ids
+    from hirobot_high.pgen import CLARIFY, replies
+    from hirobot_high.policy import tidy
+
+    said = replies("table_bussing")
+    torch.manual_seed(5)
+    vocab = build_vocab(SKILLS + said)
+    model = HiVLM(HiVLMConfig(vocab=vocab, **SMALL), encoder().word.weight[torch.tensor(vocab)].detach())
+    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    constrained = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False, constrain_utterances=False)
+    rng = np.random.default_rng(0)
+    free_said, constrained_said = [], []
+    for words in ["clean the table", "don't touch the spoon", "I also want the fork", "that's not trash"]:
+        image = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+        constrained_said.append(constrained.decide(image, [["user", words]]).utterance)
+        free_said.append(free.decide(image, [["user", words]]).utterance)
+    assert all(u in said or u == "" for u in constrained_said), constrained_said
+    assert not all(u in said or u == "" for u in free_said), free_said
+    # the free path's tidying gives back what was taught, word for word
+    for domain in ("table_bussing", "sandwich", "grocery"):
+        for reply in replies(domain):
+            assert tidy(encoder().tokenizer.decode(token_ids(reply))) == reply
+    assert CLARIFY in said
+
+
 def test_runner_decodes_only_skills_and_checkpoints_reload_or_fail_clearly(tmp_path):
     model, cfg = make_model(seed=3)  # untrained: free decoding would write anything
     skills = {"table_bussing": SKILLS}

@@ -69,6 +69,22 @@ def test_every_scenario_and_response_type_is_generated():
     assert {"confirmation", "clarification", "error_handling", "none"} == {r for _, r in seen}
 
 
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_every_reply_and_robot_turn_is_one_the_policy_may_say(domain):
+    """``replies`` is the high level's whole repertoire (its utterances are decoded inside it), so it must
+    hold every sentence the conversations have the robot say, in training and held-out words alike."""
+    allowed = set(pgen.replies(domain))
+    said = collections.Counter()
+    for evaluation in (False, True):
+        for _, _, examples in walk(Generator(seed=5), domain, seeds=range(10), evaluation=evaluation):
+            for ex in examples:
+                for text in [ex.utterance] + [t for who, t in ex.turns if who == "robot"]:
+                    if text:
+                        assert text in allowed, text
+                        said[text] += 1
+    assert len(said) >= 10, said  # the walk did reach the answers, not only the silent moments
+
+
 def test_answered_words_stay_in_the_history_while_the_task_goes_on():
     """The same words some commands back: those commands are the last ones done, none of them goes
     against the words, and the label is still the oracle's for everything done."""

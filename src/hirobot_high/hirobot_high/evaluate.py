@@ -36,12 +36,13 @@ HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "
 
 
 def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
-                affordance_threshold: float = 0.5):
+                affordance_threshold: float = 0.5, constrain_utterances: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold)
+    return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold,
+                           constrain_utterances=constrain_utterances)
 
 
 def frame_in(ep, segment) -> int:
@@ -181,12 +182,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-affordances", action="store_true",
                     help="ablation: decode any skill, not only those the grounding head sees as possible")
     ap.add_argument("--affordance-threshold", type=float, default=0.5)
+    ap.add_argument("--free-utterances", action="store_true",
+                    help="ablation: decode the utterance as free text, not inside p_gen's replies")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
     for domain in args.domains.split(","):
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
-                             affordance_threshold=args.affordance_threshold)
+                             affordance_threshold=args.affordance_threshold,
+                             constrain_utterances=not args.free_utterances)
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain)}
         for name, r in report[domain].items():

@@ -45,6 +45,7 @@ class HighLevelNode(Node):
         self.declare_parameter("max_image_age", 1.0)
         self.declare_parameter("affordances", True)  # commands only for what the grounding head sees
         self.declare_parameter("affordance_threshold", 0.5)  # how sure the head must be that an object is there
+        self.declare_parameter("constrain_utterances", True)  # say only p_gen's replies (False: free text)
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -61,7 +62,8 @@ class HighLevelNode(Node):
                 checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint
             self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value),
                                           affordances=bool(p("affordances").value),
-                                          affordance_threshold=float(p("affordance_threshold").value))
+                                          affordance_threshold=float(p("affordance_threshold").value),
+                                          constrain_utterances=bool(p("constrain_utterances").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

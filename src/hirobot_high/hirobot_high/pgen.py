@@ -222,7 +222,19 @@ CONTINUE = {"plain": ["ok, continue", "go on", "you can continue", "carry on", "
 UNCLEAR = {"plain": ["", "asdf qwerty", "um", "bla bla bla"], "polite": ["¿puedes ayudarme?", "kannst du das machen?"],
            "casual": ["zzzz", "hmm mmm"]}
 
+# What the robot says back, one template per answer (``{thing}``: how the user named an object; see
+# ``replies``, which writes them all out for the policy's decoding)
 CLARIFY = "Sorry, I didn't understand that. Could you say it again?"
+LEAVE_REPLY = "Ok, I'll leave the {thing}."
+NOT_THERE_REPLY = "Sorry, there is no {thing} {where}."
+NOT_THERE_WHERE = {"table_bussing": "on the table", "sandwich": "left", "grocery": "on the shelf"}
+ALSO_REPLY = "Ok, I'll get the {thing} too."
+STOP_REPLY = {"table_bussing": "Ok, I'll stop here.", "sandwich": "Ok, I'll finish the sandwich now.",
+              "grocery": "Ok, let's go to the checkout."}
+PAUSE_REPLY = "Ok, I'm waiting."
+CONTINUE_REPLY = "Ok, continuing."
+NOT_TRASH_REPLY = "Sorry, the {thing} is not trash. I'll put it in the bussing box."
+CONSTRAINT_REPLY = "Ok, no {thing} then."
 CONFIRM_GOAL = {"bus_all": "clean up the table", "only_trash": "throw away only the trash",
                 "only_dishes": "put away only the dishes", "vegetarian": "make you a vegetarian sandwich",
                 "ham_and_cheese": "make you a ham and cheese sandwich", "meat_lover": "make you a sandwich with all the meat",
@@ -240,6 +252,32 @@ def confirm_prompt(base: str) -> str:
     if base.startswith("items:"):
         return f"Sure, I'll get the {base[6:]}."
     return f"Sure, I'll {CONFIRM_GOAL.get(base, 'do that')}."
+
+
+def object_names(domain: str) -> list[str]:
+    """Every way p_gen's user names one of the domain's objects: its kind, color and kind, an alias."""
+    from hirobot_sim.catalog import kinds
+
+    names = set()
+    for k in kinds(domain):
+        names |= {k.name, *k.aliases, *(f"{c} {k.name}" for c in k.colors)}
+    return sorted(names)
+
+
+def replies(domain: str) -> list[str]:
+    """Every sentence the robot says in p_gen's conversations of ``domain`` (and some it never has
+    cause to, such as "no {thing} left" for an object there): what the high level may say."""
+    names = object_names(domain)
+    out = {CLARIFY, STOP_REPLY[domain], PAUSE_REPLY, CONTINUE_REPLY}
+    out |= {t.format(thing=n, where=NOT_THERE_WHERE[domain]) for t in (LEAVE_REPLY, NOT_THERE_REPLY, ALSO_REPLY)
+            for n in names}
+    if domain == "table_bussing":
+        out |= {NOT_TRASH_REPLY.format(thing=n) for n in names}
+    if domain == "sandwich":
+        out |= {CONSTRAINT_REPLY.format(thing=c) for c in CONSTRAINTS}
+    for base in PROMPTS[domain]:
+        out |= {confirm_prompt(base.format(item=n)) for n in names} if "{item}" in base else {confirm_prompt(base)}
+    return sorted(out)
 
 
 # Once answered, most interjections leave a task that goes on: the same words some commands back, with
@@ -464,7 +502,7 @@ class Generator:
             obj = self.rng.choice(left)
         thing = _thing(layout, obj, self.rng, evaluation)
         fam, words = self.say(NEGATIVE, evaluation, thing=thing)
-        return None, words, _op(intent, "without", thing), "negative_task", "confirmation", f"Ok, I'll leave the {thing}.", fam
+        return None, words, _op(intent, "without", thing), "negative_task", "confirmation", LEAVE_REPLY.format(thing=thing), fam
 
     def _addition(self, layout, done, intent, history, evaluation):
         spec, _ = apply_intent(layout, intent, done)
@@ -476,30 +514,28 @@ class Generator:
         if absent and (not others or self.rng.random() < 0.3):
             thing = self.rng.choice(absent)
             fam, words = self.say(ADDITION, evaluation, thing=thing)
-            where = {"table_bussing": "on the table", "sandwich": "left", "grocery": "on the shelf"}[layout.domain]
-            return None, words, intent, "addition", "error_handling", f"Sorry, there is no {thing} {where}.", fam
+            reply = NOT_THERE_REPLY.format(thing=thing, where=NOT_THERE_WHERE[layout.domain])
+            return None, words, intent, "addition", "error_handling", reply, fam
         if not others:
             return None
         obj = self.rng.choice(others)
         thing = _thing(layout, obj, self.rng, evaluation)
         fam, words = self.say(ADDITION, evaluation, thing=thing)
-        return None, words, _op(intent, "add", thing), "addition", "confirmation", f"Ok, I'll get the {thing} too.", fam
+        return None, words, _op(intent, "add", thing), "addition", "confirmation", ALSO_REPLY.format(thing=thing), fam
 
     def _stop(self, layout, done, intent, history, evaluation):
         fam, words = self.say(STOP, evaluation)
-        reply = {"table_bussing": "Ok, I'll stop here.", "sandwich": "Ok, I'll finish the sandwich now.",
-                 "grocery": "Ok, let's go to the checkout."}[layout.domain]
-        return None, words, _op(intent, "finish"), "stop", "confirmation", reply, fam
+        return None, words, _op(intent, "finish"), "stop", "confirmation", STOP_REPLY[layout.domain], fam
 
     def _pause(self, layout, done, intent, history, evaluation):
         fam, words = self.say(PAUSE, evaluation)
-        return None, words, _op(intent, "pause"), "pause", "confirmation", "Ok, I'm waiting.", fam
+        return None, words, _op(intent, "pause"), "pause", "confirmation", PAUSE_REPLY, fam
 
     def _continue(self, layout, done, intent, history, evaluation):
         _, wait = self.say(PAUSE, evaluation)
-        before = history + [("user", wait), ("robot", "Ok, I'm waiting."), ("command", "go back to home position")]
+        before = history + [("user", wait), ("robot", PAUSE_REPLY), ("command", "go back to home position")]
         fam, words = self.say(CONTINUE, evaluation)
-        return before, words, _op(_op(intent, "pause"), "resume"), "continue", "confirmation", "Ok, continuing.", fam
+        return before, words, _op(_op(intent, "pause"), "resume"), "continue", "confirmation", CONTINUE_REPLY, fam
 
     def _unclear(self, layout, done, intent, history, evaluation):
         fam, words = self.say(UNCLEAR, evaluation)
@@ -516,7 +552,7 @@ class Generator:
         fam, words = self.say(CORRECTION, evaluation)
         kind = layout.object(held).kind
         return (before, words, {"base": "only_trash", "ops": [["correct_held"]]}, "situated_correction", "error_handling",
-                f"Sorry, the {kind} is not trash. I'll put it in the bussing box.", fam)
+                NOT_TRASH_REPLY.format(thing=kind), fam)
 
     def _constraint(self, layout, done, intent, history, evaluation):
         if layout.domain != "sandwich":
@@ -528,4 +564,4 @@ class Generator:
             return None
         what = self.rng.choice(options)
         fam, words = self.say(CONSTRAINTS[what], evaluation)
-        return None, words, _op(intent, "without", what), "specific_constraint", "confirmation", f"Ok, no {what} then.", fam
+        return None, words, _op(intent, "without", what), "specific_constraint", "confirmation", CONSTRAINT_REPLY.format(thing=what), fam

@@ -1,7 +1,9 @@
 """Running the high level: overview image + conversation -> (command, utterance).
 
 The command is decoded greedily inside a trie of the domain's skill labels, so it is always one the low
-level was trained on; the utterance is free text over the model's vocabulary. With ``affordances`` and
+level was trained on; the utterance inside a trie of p_gen's replies (``pgen.replies``: the sentences it
+was taught, with every object name the domain has), or, with ``constrain_utterances`` off, as free text
+over the model's vocabulary, which garbles the names it has to copy. With ``affordances`` and
 a grounding head (HiVLMConfig.scene_labels) the trie holds only the skills the image affords, as the
 model itself sees it: picks of objects still there, puts of the object the latest pick was for, the
 rest always (SayCan's affordance idea, from the VLM's own head instead of a value function). Shared
@@ -21,7 +23,7 @@ from hirobot_common.checkpoint import load_checkpoint
 from .configuration_hi_vlm import HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .modeling_hi_vlm import CLS, SEP, HiVLM
-from .pgen import CLARIFY
+from .pgen import CLARIFY, replies
 
 
 def load_high_level(path) -> tuple[HiVLM, dict]:
@@ -41,9 +43,8 @@ class Decision:
 
 def tidy(text: str) -> str:
     """WordPiece decoding of an uncased vocabulary -> a sentence ("ok, i ' ll go ." -> "Ok, I'll go.")."""
-    import re
-
     text = re.sub(r"\s*'\s*", "'", text.strip())
+    text = re.sub(r"\s*-\s*", "-", text)
     text = re.sub(r"\s+([.,?!])", r"\1", text)
     text = re.sub(r"\bi\b", "I", text)
     text = re.sub(r"([.?!]\s+)([a-z])", lambda m: m.group(1) + m.group(2).upper(), text)
@@ -52,16 +53,17 @@ def tidy(text: str) -> str:
     return text[:1].upper() + text[1:]
 
 
-class SkillTrie:
-    """Token sequences of the skill labels (each ending in [SEP]) in sub-vocabulary indices."""
+class PhraseTrie:
+    """Token sequences of phrases (skill labels, replies; each ending in [SEP]) in sub-vocabulary indices;
+    ``labels`` maps each sequence back to its phrase. "" is the empty answer (a bare [SEP])."""
 
-    def __init__(self, labels: list[str], index: dict):
+    def __init__(self, labels: list[str], index: dict, max_tokens: int | None = None):
         self.root: dict = {}
         self.labels = {}
         for label in labels:
             ids = [index[t] for t in token_ids(label) if t in index]
-            if len(ids) != len(token_ids(label)):
-                continue  # a word the model cannot write: it was never a training target
+            if len(ids) != len(token_ids(label)) or (max_tokens is not None and len(ids) >= max_tokens):
+                continue  # a word the model cannot write, or longer than its answers: never a training target
             node = self.root
             for t in ids + [index[SEP]]:
                 node = node.setdefault(t, {})
@@ -108,7 +110,7 @@ class HighLevelRunner:
     well; README: it is what makes the pretrained eyes count)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
-                 affordance_threshold: float = 0.5, gate_puts: bool | None = None):
+                 affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -119,7 +121,10 @@ class HighLevelRunner:
             raise ValueError(f"the high-level checkpoint knows no skills of domain {domain!r}")
         self.skills = skills
         self.index = {tok: i for i, tok in enumerate(self.cfg.vocab)}
-        self.trie = SkillTrie(skills, self.index)
+        self.trie = PhraseTrie(skills, self.index)
+        # with the empty answer, so a checkpoint that cannot write a reply stays silent
+        self.reply_trie = PhraseTrie(replies(domain) + [""], self.index, self.cfg.max_utterance_tokens) \
+            if constrain_utterances else None
         self.affordances = (affordances and self.model.scene_head is not None
                             and domain in self.meta.get("affordance_domains", [domain]))
         self.affordance_threshold = affordance_threshold
@@ -154,8 +159,8 @@ class HighLevelRunner:
             dec["pos"] += 1
             return logits[0]
 
-        def decode_command() -> tuple[str, int]:  # only continuations that stay inside the skill trie
-            node, cmd = trie.root, []
+        def decode_in(phrases: PhraseTrie) -> tuple[str, int]:  # only continuations that stay inside the trie
+            node, ids = phrases.root, []
             while True:
                 logits = next_logits()
                 allowed = torch.tensor(list(node))
@@ -163,33 +168,33 @@ class HighLevelRunner:
                 node = node[choice]
                 dec["token"] = torch.tensor([choice])
                 if choice == sep:
-                    return trie.labels[tuple(cmd)], len(cmd) + 1
-                cmd.append(choice)
+                    return phrases.labels[tuple(ids)], len(ids) + 1
+                ids.append(choice)
 
-        def decode_utterance() -> list[int]:  # free text
-            utt = []
+        def decode_utterance() -> tuple[str, int]:
+            if self.reply_trie is not None:
+                return decode_in(self.reply_trie)
+            ids = []
             for _ in range(self.cfg.max_utterance_tokens):
                 choice = int(next_logits().argmax())
                 dec["token"] = torch.tensor([choice])
                 if choice == sep:
                     break
-                utt.append(choice)
+                ids.append(choice)
             dec["token"] = torch.tensor([sep])  # a cut-off utterance still ends the part
-            return utt
+            return tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in ids])), len(ids) + 1
 
-        utt = decode_utterance() if self.cfg.utterance_first else None
-        command, cmd_tokens = decode_command()
+        said = decode_utterance() if self.cfg.utterance_first else None
+        command, cmd_tokens = decode_in(trie)
         t_cmd = time.perf_counter() - t0
         if on_command is not None:
             on_command(command)
-        if utt is None:
-            utt = decode_utterance()
-        utterance = tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in utt]))
+        utterance, utt_tokens = said if said is not None else decode_utterance()
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
-        return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, len(utt) + 1)
+        return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
 
-    def _afforded_trie(self, scene: torch.Tensor, turns: list) -> SkillTrie:
+    def _afforded_trie(self, scene: torch.Tensor, turns: list) -> PhraseTrie:
         issued = [text for who, text in turns if who == "command"]
         labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold,
                                          self.gate_puts))
@@ -197,7 +202,7 @@ class HighLevelRunner:
             if len(self._tries) > 256:
                 self._tries.clear()
             try:
-                self._tries[labels] = SkillTrie(list(labels), self.index)
+                self._tries[labels] = PhraseTrie(list(labels), self.index)
             except ValueError:  # nothing writable is afforded: every skill
                 self._tries[labels] = self.trie
         return self._tries[labels]

@@ -37,7 +37,7 @@ import numpy as np
 from .configuration_hi_vlm import HiVLMConfig
 from .data import chw_frame
 from .intent import IntentError
-from .pgen import CONTINUE, Example, Generator, confirm_prompt, scenario_of_prompt
+from .pgen import CONTINUE, CONTINUE_REPLY, Example, Generator, confirm_prompt, scenario_of_prompt
 
 # what may come at a random time: pgen.INTERJECTIONS less "continue" (it answers a pause: resume below)
 # and "constraint" (sandwich only)
@@ -83,7 +83,7 @@ def draw_scenario(domain: str, layout, rng: random.Random, max_seconds: float):
         if not intent["ops"] or intent["ops"][-1] != ["pause"]:
             return None
         _, words = gen.say(CONTINUE, False)
-        replies[words] = ("Ok, continuing.", "continue", "confirmation")
+        replies[words] = (CONTINUE_REPLY, "continue", "confirmation")
         return words, [["resume"]]
 
     events = []

@@ -128,6 +128,29 @@ def test_utterances_are_decoded_inside_p_gens_replies(tmp_path):
     assert CLARIFY in said
 
 
+def test_the_reply_is_the_likeliest_sentence_not_the_likeliest_first_word(tmp_path):
+    """Taught to answer the same moment "Ok, I'll stop here." (and go home) 2 times in 5 and three
+    "Sorry, ..." (each with a pick) once each, the first word is more likely "Sorry", the sentence
+    "Ok, I'll stop here.": greedy says a "Sorry" one, the beam the sentence. The answer is written
+    utterance first, so the command decoded next shows that it was given the reply the beam chose."""
+    from hirobot_high.pgen import replies
+
+    torch.manual_seed(7)
+    vocab = build_vocab(SKILLS + replies("table_bussing"))
+    model = HiVLM(HiVLMConfig(vocab=vocab, utterance_first=True, **SMALL), encoder().word.weight[torch.tensor(vocab)].detach())
+    answers = [("Ok, I'll stop here.", SKILLS[3])] * 2 + [
+        (f"Sorry, there is no {thing} on the table.", skill)
+        for thing, skill in (("fork", SKILLS[0]), ("spoon", SKILLS[1]), ("plate", SKILLS[2]))]
+    turns = [["user", "clean the table"], ["user", "that's enough"]]
+    data = collate([sample(model.cfg, turns, skill, reply, seed=0) for reply, skill in answers])  # one moment
+    runner, image = overfit_runner(model, data, tmp_path / "ck")
+    greedy = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False, utterance_beams=1)
+    best = runner.decide(image, turns)
+    assert (best.utterance, best.command) == answers[0]
+    first_word = greedy.decide(image, turns)
+    assert (first_word.utterance, first_word.command) in answers[2:], first_word
+
+
 def test_runner_decodes_only_skills_and_checkpoints_reload_or_fail_clearly(tmp_path):
     model, cfg = make_model(seed=3)  # untrained: free decoding would write anything
     skills = {"table_bussing": SKILLS}

@@ -107,10 +107,12 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
 class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
     in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
-    well; README: it is what makes the pretrained eyes count)."""
+    well; README: it is what makes the pretrained eyes count). ``constrain_utterances``: say only p_gen's
+    replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
-                 affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True):
+                 affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
+                 utterance_beams: int = 4):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -125,6 +127,7 @@ class HighLevelRunner:
         # with the empty answer, so a checkpoint that cannot write a reply stays silent
         self.reply_trie = PhraseTrie(replies(domain) + [""], self.index, self.cfg.max_utterance_tokens) \
             if constrain_utterances else None
+        self.utterance_beams = utterance_beams
         self.affordances = (affordances and self.model.scene_head is not None
                             and domain in self.meta.get("affordance_domains", [domain]))
         self.affordance_threshold = affordance_threshold
@@ -141,14 +144,7 @@ class HighLevelRunner:
         ``on_command(label)`` is called as soon as the command is decoded (before the utterance, unless
         the model says it first: HiVLMConfig.utterance_first)."""
         t0 = time.perf_counter()
-        item = encode_turns(turns, self.cfg)
-        batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
-                 "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
-                 "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
-        joints = robot_state(state, self.cfg.state_dim) if self.cfg.state_dim else None
-        if joints is not None:
-            batch["state"] = joints[None]
-        cache, mask, scene = self.model.prefill(batch, with_scene=True)
+        cache, mask, scene = self.prefill(image, turns, state)
         t_prefill = time.perf_counter() - t0
         trie = self._afforded_trie(scene[0], turns) if self.affordances else self.trie
         sep = self.index[SEP]
@@ -171,9 +167,38 @@ class HighLevelRunner:
                     return phrases.labels[tuple(ids)], len(ids) + 1
                 ids.append(choice)
 
+        def decode_best(phrases: PhraseTrie) -> tuple[str, int]:
+            """The phrase of highest log-likelihood, by beam search in the trie. Greedy, a first word that
+            misses ("Sorry" for "Ok, I'll stop here.") would hold the rest of the answer to the sentences
+            that start with it, and one of those (asking to repeat) is then said while the robot acts."""
+            beams = [(0.0, [], phrases.root)]  # (log-likelihood, ids, trie node), all equally long
+            best = None                        # (log-likelihood, ids, cache, mask) of a finished phrase
+            while beams:
+                logits, cache, mask = self.model.step(dec["token"], dec["pos"], dec["cache"], dec["mask"])
+                dec["pos"] += 1
+                logp = torch.log_softmax(logits, -1)
+                grown = []
+                for b, (score, ids, node) in enumerate(beams):
+                    for t, child in node.items():
+                        total = score + float(logp[b, t])
+                        if t != sep:
+                            grown.append((total, b, ids + [t], child))
+                        elif best is None or total > best[0]:
+                            best = (total, ids, [(k[b:b + 1], v[b:b + 1]) for k, v in cache], mask[b:b + 1])
+                # a phrase only loses likelihood as it grows: none below the best finished one can win
+                grown = sorted((g for g in grown if best is None or g[0] > best[0]), key=lambda g: -g[0])[:self.utterance_beams]
+                rows = torch.tensor([b for _, b, _, _ in grown], dtype=torch.long)
+                beams = [(total, ids, node) for total, _, ids, node in grown]
+                dec["token"] = torch.tensor([ids[-1] for _, ids, _ in beams], dtype=torch.long)
+                dec["cache"] = [(k[rows], v[rows]) for k, v in cache]
+                dec["mask"] = mask[rows]
+            _, ids, dec["cache"], dec["mask"] = best
+            dec["token"] = torch.tensor([sep])
+            return phrases.labels[tuple(ids)], len(ids) + 1
+
         def decode_utterance() -> tuple[str, int]:
             if self.reply_trie is not None:
-                return decode_in(self.reply_trie)
+                return decode_best(self.reply_trie)
             ids = []
             for _ in range(self.cfg.max_utterance_tokens):
                 choice = int(next_logits().argmax())
@@ -193,6 +218,17 @@ class HighLevelRunner:
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
         return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
+
+    def prefill(self, image, turns: list, state=None):
+        """The prefix of one decision (decide's arguments) run once: (KV cache, mask (1, P), scene (1, K))."""
+        item = encode_turns(turns, self.cfg)
+        batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
+                 "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
+                 "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
+        joints = robot_state(state, self.cfg.state_dim) if self.cfg.state_dim else None
+        if joints is not None:
+            batch["state"] = joints[None]
+        return self.model.prefill(batch, with_scene=True)
 
     def _afforded_trie(self, scene: torch.Tensor, turns: list) -> PhraseTrie:
         issued = [text for who, text in turns if who == "command"]

@@ -3,7 +3,8 @@
   source scripts/env.bash && python bench/bench_high_latency.py [--checkpoint checkpoints/high] [--n 30]
 
 1. In process: prefill (image + conversation -> KV cache), per-token decode, time to the command
-   (the low level can act), and the whole answer (command + utterance), over held-out-style turns.
+   (the low level can act), and the whole answer (command + utterance), over held-out-style turns;
+   the utterance searched inside p_gen's replies (what the node does) and, for comparison, free.
 2. Across processes: the robot bridge (camera) and the high_level node run as their own processes;
    this process publishes interjections on /hirobot/interjection and times the arrival of the
    Command they trigger (trigger == INTERJECTION): interjection -> new Command, p50/p95.
@@ -25,11 +26,11 @@ WORDS = ["don't touch the white bowl", "that's not trash", "leave the rest", "ok
          "wait", "hold on a moment", "keep going", "skip the spoon", "thanks, please carry on"]
 
 
-def in_process(checkpoint: str, n: int) -> None:
+def in_process(checkpoint: str, n: int, constrain_utterances: bool = True) -> None:
     from hirobot_high.policy import HighLevelRunner
     from hirobot_sim.world import World
 
-    runner = HighLevelRunner(checkpoint, "table_bussing", threads=1)
+    runner = HighLevelRunner(checkpoint, "table_bussing", threads=1, constrain_utterances=constrain_utterances)
     world = World("table_bussing", 1004)
     image, state = world.render("front"), world.state()
     rows = []
@@ -104,8 +105,10 @@ def main() -> int:
     ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "high"))
     ap.add_argument("--n", type=int, default=30)
     args = ap.parse_args()
-    print("high level, in process (1 thread):")
+    print("high level, in process (1 thread), utterance searched inside p_gen's replies (beam 4):")
     in_process(args.checkpoint, args.n)
+    print("high level, in process (1 thread), utterance decoded free (greedy):")
+    in_process(args.checkpoint, args.n, constrain_utterances=False)
     print("high level, across processes (bridge camera -> high_level node; this process talks and listens):")
     across_processes(args.checkpoint, args.n)
     return 0

@@ -28,6 +28,7 @@ high_level:
     affordances: true         # decode only commands the grounding head sees as possible (checkpoints with one)
     affordance_threshold: 0.5 # how sure the head must be that an object is there to allow its pick
     constrain_utterances: true # say only sentences p_gen taught it (false: free text, which garbles names)
+    utterance_beams: 4        # beam width of the search for the likeliest of those sentences
 
 text_to_speech:
   ros__parameters:

@@ -46,6 +46,7 @@ class HighLevelNode(Node):
         self.declare_parameter("affordances", True)  # commands only for what the grounding head sees
         self.declare_parameter("affordance_threshold", 0.5)  # how sure the head must be that an object is there
         self.declare_parameter("constrain_utterances", True)  # say only p_gen's replies (False: free text)
+        self.declare_parameter("utterance_beams", 4)  # beam width of that search for the likeliest reply
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -63,7 +64,8 @@ class HighLevelNode(Node):
             self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value),
                                           affordances=bool(p("affordances").value),
                                           affordance_threshold=float(p("affordance_threshold").value),
-                                          constrain_utterances=bool(p("constrain_utterances").value))
+                                          constrain_utterances=bool(p("constrain_utterances").value),
+                                          utterance_beams=int(p("utterance_beams").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

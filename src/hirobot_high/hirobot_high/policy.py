@@ -127,6 +127,8 @@ class HighLevelRunner:
         # with the empty answer, so a checkpoint that cannot write a reply stays silent
         self.reply_trie = PhraseTrie(replies(domain) + [""], self.index, self.cfg.max_utterance_tokens) \
             if constrain_utterances else None
+        if utterance_beams < 1:
+            raise ValueError(f"utterance_beams must be at least 1, not {utterance_beams}")
         self.utterance_beams = utterance_beams
         self.affordances = (affordances and self.model.scene_head is not None
                             and domain in self.meta.get("affordance_domains", [domain]))

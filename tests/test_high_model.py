@@ -18,9 +18,9 @@ UTTERANCES = ["Sure, I'll clean up the table.", "Ok, I'll leave the red bowl.", 
 SMALL = dict(d_model=64, n_heads=4, layers=2, image_size=32, image_grid=2)
 
 
-def make_model(seed=0, **overrides):
+def make_model(seed=0, utterances=UTTERANCES, **overrides):
     torch.manual_seed(seed)
-    vocab = build_vocab(SKILLS + UTTERANCES)
+    vocab = build_vocab(SKILLS + utterances)
     cfg = HiVLMConfig(vocab=vocab, **{**SMALL, **overrides})
     return HiVLM(cfg, encoder().word.weight[torch.tensor(vocab)].detach()), cfg
 
@@ -107,9 +107,7 @@ def test_utterances_are_decoded_inside_p_gens_replies(tmp_path):
     from hirobot_high.policy import tidy
 
     said = replies("table_bussing")
-    torch.manual_seed(5)
-    vocab = build_vocab(SKILLS + said)
-    model = HiVLM(HiVLMConfig(vocab=vocab, **SMALL), encoder().word.weight[torch.tensor(vocab)].detach())
+    model, _ = make_model(seed=5, utterances=said)
     save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
     constrained = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
     free = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False, constrain_utterances=False)
@@ -135,9 +133,7 @@ def test_the_reply_is_the_likeliest_sentence_not_the_likeliest_first_word(tmp_pa
     utterance first, so the command decoded next shows that it was given the reply the beam chose."""
     from hirobot_high.pgen import replies
 
-    torch.manual_seed(7)
-    vocab = build_vocab(SKILLS + replies("table_bussing"))
-    model = HiVLM(HiVLMConfig(vocab=vocab, utterance_first=True, **SMALL), encoder().word.weight[torch.tensor(vocab)].detach())
+    model, _ = make_model(seed=7, utterances=replies("table_bussing"), utterance_first=True)
     answers = [("Ok, I'll stop here.", SKILLS[3])] * 2 + [
         (f"Sorry, there is no {thing} on the table.", skill)
         for thing, skill in (("fork", SKILLS[0]), ("spoon", SKILLS[1]), ("plate", SKILLS[2]))]

@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from conftest import ROOT, run_hirobot
-from hirobot_high.closed_loop import bar_chart, done_from_world, markdown, scenarios, summarize, task_progress
+from hirobot_high.closed_loop import done_from_world, markdown, scenarios, summarize, task_progress
 from hirobot_high.intent import HOME, acceptable_commands, choice_specs
 from hirobot_sim.expert import SHELF_STOP, run_task
 from hirobot_sim.tasks import make_task, score_world

@@ -12,7 +12,7 @@ import pytest
 from hirobot_high import pgen
 from hirobot_high.data import domain_skills
 from hirobot_high.intent import acceptable_commands, apply_intent, next_command, remaining_steps, select
-from hirobot_high.pgen import SCENARIOS, Generator
+from hirobot_high.pgen import RESPONSES, SCENARIOS, Generator
 from hirobot_sim.scene import DOMAINS, sample_layout
 
 HANDWRITTEN = pathlib.Path(__file__).parent / "data" / "handwritten_interactions.jsonl"
@@ -66,7 +66,7 @@ def test_every_scenario_and_response_type_is_generated():
         for _, _, examples in walk(gen, domain, seeds=range(12)):
             seen.update((ex.scenario, ex.response) for ex in examples)
     assert {s for s, _ in seen} == set(SCENARIOS)
-    assert {"confirmation", "clarification", "error_handling", "none"} == {r for _, r in seen}
+    assert {r for _, r in seen} == set(RESPONSES)
 
 
 @pytest.mark.parametrize("domain", DOMAINS)

@@ -36,12 +36,6 @@ def message_class(type_name: str) -> Type:
         ) from None
 
 
-def type_name_of(msg_class: Type) -> str:
-    """The ROS type name of a generated message class, e.g. 'std_msgs/msg/String'."""
-    module = msg_class.__module__.split(".")  # e.g. std_msgs.msg._string
-    return f"{module[0]}/{module[1]}/{msg_class.__name__}"
-
-
 def declare_string_list(node: Node, name: str) -> list[str]:
     """Declare a string-array parameter that may be left unset (YAML cannot type an empty list) and
     return its value, [] when unset."""

@@ -57,9 +57,6 @@ class ChunkExecutor:
     def __init__(self, timeout: float = 0.5):
         self.timeout = timeout
         self.chunk: _Chunk | None = None
-        self.rows_played = 0
-        self.rows_skipped = 0
-        self._last_index = -1
 
     def submit(self, actions: np.ndarray, stamp: float, period: float, now: float) -> int:
         """Take a validated chunk. Returns the row it starts from (rows before it are in the past)."""
@@ -69,8 +66,6 @@ class ChunkExecutor:
         if start >= len(actions):
             raise ChunkRejected(f"chunk is stale: all {len(actions)} rows are in the past ({now - stamp:.3f} s old)")
         self.chunk = _Chunk(actions, stamp, period)
-        self.rows_skipped += start
-        self._last_index = start - 1
         return start
 
     def action_at(self, now: float) -> tuple[np.ndarray | None, str]:
@@ -81,10 +76,6 @@ class ChunkExecutor:
         i = int(np.floor((now - c.stamp) / c.period + 1e-9))
         if i < len(c.actions):
             i = max(i, 0)
-            if i > self._last_index + 1:
-                self.rows_skipped += i - self._last_index - 1
-            self._last_index = max(self._last_index, i)
-            self.rows_played += 1
             return c.actions[i], "chunk"
         end = c.stamp + len(c.actions) * c.period
         if now - end <= self.timeout:

@@ -152,11 +152,65 @@ def test_runner_continues_the_chunk_under_way_only_for_the_same_command():
     assert np.array_equal(a, fresh.chunk(images, state, drive, noise=noises[0])[0])
 
 
+def test_runner_starts_picks_from_the_ready_pose():
+    """The shipped policy in a real MuJoCo world: at the demos' start pose a pick is the policy's at once;
+    from elsewhere the arm first makes the scripted move there (grippers open) and the real arm arrives;
+    then the pick is the policy's fresh chunk. Home is that move and stays there; off, nothing is scripted."""
+    import torch
+
+    from hirobot_low.policy import HOME_COMMAND, LowLevelRunner, READY_TOLERANCE
+    from hirobot_sim.world import World
+
+    runner = LowLevelRunner("checkpoints/low_table_bussing")
+    plain = LowLevelRunner("checkpoints/low_table_bussing", ready_pose=False)
+    ready, joints = runner.ready, list(range(6))
+    world = World("table_bussing", 1000)
+    obj = world.layout.objects[0]
+    pick = f"pick up the {obj.color} {obj.kind}"
+    noise = torch.randn(1, runner.cfg.horizon, runner.cfg.max_action_dim, generator=torch.Generator().manual_seed(0))
+
+    def policy_chunk(r):
+        return r.chunk(world.images(r.cfg.cameras), world.state(), pick, noise=noise)[0]
+
+    assert np.abs(world.state()[joints] - ready[joints]).max() < READY_TOLERANCE  # episodes start there
+    assert np.array_equal(policy_chunk(runner), policy_chunk(plain))
+    away = ready[joints] + np.array([0.4, 0.3, -0.3, 0.2, 0.1, -2.5], dtype=np.float32)
+    world.set_arm_configuration(0, away)
+    world.settle(0.2)
+    start = world.state()
+    moves, executed = 0, None
+    while True:
+        a, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), pick, noise=noise, executed=executed)
+        if moves and np.array_equal(a, policy_chunk(plain)):
+            break  # arrived: the policy's fresh chunk
+        assert moves < 20, "the scripted move never ended"
+        if not moves:  # from where the arm is, straight to the ready pose, the grippers open
+            gap = np.abs(a[:, joints] - ready[joints])
+            assert np.all(np.diff(gap, axis=0) <= 1e-6) and np.abs(a[0, joints] - start[joints]).max() < 0.05
+            assert np.all(a[:, 6] == 0.0)
+        for row in a[:5]:
+            world.step(row)
+        moves, executed = moves + 1, 5
+    assert np.abs(world.state()[joints] - ready[joints]).max() < READY_TOLERANCE, world.state()
+    assert 10 <= moves <= 14  # 1 s of move and 0.2 s still, a chunk every 0.1 s
+    # home is the same move, then holds the pose (the policy never acts under it)
+    world.set_arm_configuration(0, away)
+    held = [runner.chunk(world.images(runner.cfg.cameras), world.state(), HOME_COMMAND, executed=e)[0]
+            for e in (None, *[5] * 15)]
+    assert np.allclose(held[-1][:, joints], ready[joints]) and np.allclose(held[-1], held[-2])
+    # off: from there too the pick is the policy's
+    world.set_arm_configuration(0, away)
+    scripted = runner.chunk(world.images(runner.cfg.cameras), world.state(), pick, noise=noise)[0]
+    assert not np.allclose(policy_chunk(plain), scripted, atol=0.05)
+    world.close()
+
+
 def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     from hirobot_low.evaluate import run_episode, summarize
     from hirobot_low.policy import LowLevelRunner
 
     runner = LowLevelRunner(str(save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")))
+    assert runner.ready is None  # a checkpoint without a ready_state: every command is the policy's
     ep = run_episode(runner, "table_bussing", 1000, task="only_trash", time_scale=0.1)
     kinds = [s["kind"] for s in ep["skills"]]
     assert kinds[0] == "pick" and kinds[-1] == "home" and 0.0 <= ep["progress"] <= 1.0

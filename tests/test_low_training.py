@@ -269,6 +269,9 @@ def test_ddp_two_processes_train_and_resume(demos, tmp_path):
     assert "2 process(es)" in result.stderr and "step 2/2" in result.stderr
     model, meta = load_policy(out)
     assert meta["step"] == 2 and meta["domain"] == "table_bussing" and meta["skills"]
+    from hirobot_sim.episodes import DemoDataset
+    first = DemoDataset(str(demos), domain="table_bussing").episode(0).state[0]
+    assert np.allclose(meta["ready_state"], first, atol=1e-4)  # where the demos start: the runner's ready pose
     again = train(demos, out, steps=4)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming from step 2" in again.stderr and "step 4/4" in again.stderr

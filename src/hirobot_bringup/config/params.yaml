@@ -16,6 +16,7 @@ low_level:
     max_image_age: 0.5        # seconds; older camera frames count as missing
     guide_time: 0.5           # each chunk starts from the rest of the last one at this flow time; 0: fresh chunks
     fresh_commands: ["go to "] # commands starting so are sampled fresh all the same (the base's drives)
+    ready_pose: true          # picks start from the demos' start pose (a scripted move there first); home is that move
 
 high_level:
   ros__parameters:

@@ -288,7 +288,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method)}
+            "checkpoints": episode_checkpoints(domain, method), "ready_pose": low.ready is not None}
 
 
 def _job(args):
@@ -414,6 +414,12 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and r.get("checkpoints", this_run) != this_run:
             ap.error(f"{out} holds {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
                      "give this run another --out")
+        # rows from before the ready pose lack the field; the low level's behaviour differs with it
+        config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
+        ready = "ready_state" in json.loads(config.read_text()).get("meta", {})
+        if r["method"] in args.methods.split(",") and r.get("ready_pose", False) != ready:
+            ap.error(f"{out} holds {r['method']} episodes run {'without' if ready else 'with'} the low level's "
+                     "ready pose: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []
     for domain in args.domains.split(","):

@@ -101,10 +101,12 @@ def shuffled(steps: list, rng: np.random.Generator) -> list:
 
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
-                time_scale: float = 1.0, shuffle_order: bool = False, home_between_attempts: bool = False) -> dict:
+                time_scale: float = 1.0, shuffle_order: bool = False, home_between_attempts: bool = False,
+                home_before_picks: bool = False) -> dict:
     """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit.
     ``home_between_attempts``: a missed pick is retried after "go back to home position" (from the
-    pose the demos start a pick from), not from where the miss left the arm.
+    pose the demos start a pick from), not from where the miss left the arm. ``home_before_picks``:
+    every pick, first attempts too, starts from there (the episode's first starts there anyway).
     The flow's noise is seeded by the episode's seed, so a rerun repeats it."""
     torch.manual_seed(seed)
     world = World(domain, seed)
@@ -123,7 +125,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
             continue
         # like a person commanding the robot, the oracle repeats a pick that did not take
         for attempt in range(PICK_ATTEMPTS if kind == "pick" else 1):
-            if attempt and home_between_attempts:
+            if attempt and home_between_attempts or home_before_picks and kind == "pick" and (attempt or skills):
                 _execute(runner, world, HOME_STEP, time_scale)
             done = _execute(runner, world, step, time_scale)
             if done:
@@ -158,9 +160,9 @@ def summarize(episodes: list) -> dict:
 _runner: LowLevelRunner | None = None  # one per worker process, built once (pool initializer)
 
 
-def _start_worker(checkpoint: str) -> None:
+def _start_worker(checkpoint: str, ready_pose: bool = True) -> None:
     global _runner
-    _runner = LowLevelRunner(checkpoint)
+    _runner = LowLevelRunner(checkpoint, ready_pose=ready_pose)
 
 
 def _job(args):
@@ -207,17 +209,26 @@ def main(argv=None) -> int:
     ap.add_argument("--time-scale", type=float, default=1.0, help="shortens every skill's time limit (smoke runs)")
     ap.add_argument("--home-between-attempts", action="store_true",
                     help="retry a missed pick from the home pose, not from where the miss left the arm")
+    ap.add_argument("--home-before-picks", action="store_true",
+                    help="send the arm home before every pick (the demos go from a put straight to the next pick)")
+    ap.add_argument("--no-ready-pose", action="store_true",
+                    help="no scripted move to the ready pose before picks: every command is the learned policy's")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
     ap.add_argument("--out", help="per-episode results and the summary as JSON, rewritten after every episode; "
                                   "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)
-    LowLevelRunner(args.checkpoint)  # a missing or mismatched checkpoint fails here, before any worker starts
+    # a missing or mismatched checkpoint fails here, before any worker starts
+    ready = LowLevelRunner(args.checkpoint, ready_pose=not args.no_ready_pose).ready is not None
     weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]
     protocol = {"shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
     if args.home_between_attempts:  # recorded only where used: files from before it resume
         protocol["home_between_attempts"] = True
+    if args.home_before_picks:
+        protocol["home_before_picks"] = True
     run = {"domain": args.domain, "checkpoint": str(pathlib.Path(args.checkpoint).resolve()), "weights": weights,
            **protocol}
+    if ready:  # recorded only where used: files from before it resume
+        run["ready_pose"] = True
     out = pathlib.Path(args.out) if args.out else None
     try:
         episodes = read_results(out, run) if out else []
@@ -230,7 +241,8 @@ def main(argv=None) -> int:
     if have:
         print(f"resuming {out}: {len(have)} episodes there, {len(jobs)} to run", file=sys.stderr)
     t0 = time.monotonic()
-    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), _start_worker, (args.checkpoint,)) as pool:
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), _start_worker,
+                                                 (args.checkpoint, not args.no_ready_pose)) as pool:
         for i, ep in enumerate(pool.imap_unordered(_job, jobs), 1):
             episodes.append(ep)
             if out:

@@ -4,7 +4,8 @@ Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/
 /hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
 A new command triggers an inference at once; under the same command each chunk is guided by the
 rest of the previous one (parameter ``guide_time``, 0: off; ``fresh_commands``: never for these, the
-base's drives; LowLevelRunner). Missing cameras, odd
+base's drives; LowLevelRunner; ``ready_pose``: a pick that starts away from the demos' start pose is
+preceded by a scripted move there, and "go back to home position" is that move). Missing cameras, odd
 image sizes or encodings and NaN states are logged and skipped; the node keeps running. Logs chunk
 latency p50/p95 every 10 s.
 """
@@ -38,13 +39,15 @@ class LowLevelNode(Node):
         self.declare_parameter("max_image_age", 0.5)
         self.declare_parameter("guide_time", GUIDE_TIME)
         self.declare_parameter("fresh_commands", list(FRESH_COMMANDS))  # command prefixes never guided
+        self.declare_parameter("ready_pose", True)
         p = self.get_parameter
         checkpoint = pathlib.Path(p("checkpoint").value)
         if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
             checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint  # the checkpoints shipped in the repo
         self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value),
                                      guide_time=float(p("guide_time").value),
-                                     fresh_commands=tuple(p("fresh_commands").value))
+                                     fresh_commands=tuple(p("fresh_commands").value),
+                                     ready_pose=bool(p("ready_pose").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None

@@ -19,15 +19,27 @@ GUIDE_TIME = 0.5  # flow time a guided chunk starts at (FlowVLA.predict_action_c
 # as the heading nears the stop; a guided chunk carries the rate of the one under way on past it
 # (measured in grocery: "go to the table" 0/20 guided, README)
 FRESH_COMMANDS = ("go to ",)
+# Every demo starts its first pick from one pose (the checkpoint's ``ready_state``) and every later one from
+# wherever the put before it ended; on 100 held-out seeds the policy took 68% of first picks and 23% of the
+# others, and with the arm put back in that pose before each pick nearly all (README, low level). So a
+# pick that starts away from it is preceded by a scripted joint-space move there, and "go back to home
+# position" is that move: the learned policy acts only from where its demos acted.
+READY_COMMANDS = ("pick up ",)
+HOME_COMMAND = "go back to home position"
+READY_SECONDS, SETTLE_SECONDS = 1.0, 0.2  # the expert's own go-home time; then a still moment to settle
+READY_TOLERANCE = 0.05  # rad: any arm joint farther than this from the ready pose counts as away
+CONTROL_HZ = 50
 
 
 class LowLevelRunner:
     """``guide_time``: replanning under the same command starts each chunk from the rest of the previous
     one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09),
-    except for commands that start with one of ``fresh_commands``."""
+    except for commands that start with one of ``fresh_commands``. ``ready_pose``: picks start from the
+    pose the demos' first picks start from (``READY_COMMANDS``), reached by a scripted move; off, or for a
+    checkpoint without a ``ready_state``, every command is the learned policy's."""
 
     def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME,
-                 fresh_commands: tuple = FRESH_COMMANDS):
+                 fresh_commands: tuple = FRESH_COMMANDS, ready_pose: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_policy(checkpoint)
@@ -36,6 +48,9 @@ class LowLevelRunner:
         self.fresh_commands = tuple(fresh_commands)
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
+        ready = self.meta.get("ready_state") if ready_pose else None
+        self.ready = None if ready is None else np.asarray(ready, dtype=np.float32)[: self.cfg.state_dim]
+        self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
 
     def text(self, command: str) -> torch.Tensor:
         if command not in self._text:
@@ -54,6 +69,14 @@ class LowLevelRunner:
         if not np.isfinite(state).all():
             raise ValueError("joint state holds NaN or inf")
         t0 = time.perf_counter()
+        new_command = executed is None or self._last is None or self._last[0] != command
+        if self.ready is not None:
+            moved, arrived = self._scripted(state, command, new_command, executed)
+            if moved is not None:
+                self._last = (command, moved)
+                return moved, time.perf_counter() - t0
+            if arrived:
+                executed = None  # the pick itself starts fresh, not guided by the scripted hold
         batch = {"images": image_tensor(images, self.cfg.cameras, self.cfg.image_size),
                  "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
         guide = None
@@ -64,3 +87,42 @@ class LowLevelRunner:
         actions = self.model.predict_action_chunk(batch, noise, guide, self.guide_time)[0].numpy()
         self._last = (command, actions)
         return actions, time.perf_counter() - t0
+
+    def _arm_dims(self) -> tuple[list[int], list[int]]:
+        """Arm joint dims and gripper dims of the action (per arm: its joints, then its gripper)."""
+        joints = sorted(self.cfg.relative_action_dims)
+        grippers = [d + 1 for d in joints if d + 1 not in joints]
+        return joints, grippers
+
+    def _scripted(self, state: np.ndarray, command: str, new_command: bool, executed: int | None):
+        """(the next chunk of the scripted move to the ready pose or None when the policy acts, whether the
+        move has just ended)."""
+        joints, grippers = self._arm_dims()
+        if new_command:
+            away = np.abs(state[joints] - self.ready[joints]).max() > READY_TOLERANCE
+            wants = command == HOME_COMMAND or (command.startswith(READY_COMMANDS) and away)
+            self._move = [command, self._ready_path(state, joints, grippers), 0] if wants else None
+        elif self._move is not None and executed is not None:
+            self._move[2] += executed
+        if self._move is None:
+            return None, False
+        rows = self._move[1][self._move[2]:]
+        if len(rows) == 0:
+            if command != HOME_COMMAND:  # arrived: the pick is the policy's from here
+                self._move = None
+                return None, True
+            rows = self._move[1][-1:]  # home holds the pose
+        pad = np.repeat(rows[-1:], max(0, self.cfg.horizon - len(rows)), axis=0)
+        return np.concatenate([rows, pad])[: self.cfg.horizon], False
+
+    def _ready_path(self, state: np.ndarray, joints: list[int], grippers: list[int]) -> np.ndarray:
+        """(T, action_dim) absolute actions: a minimum-jerk joint move from ``state`` to the ready pose with
+        the grippers open, then a still moment; other action dims (base velocities) 0."""
+        n, settle = int(READY_SECONDS * CONTROL_HZ), int(SETTLE_SECONDS * CONTROL_HZ)
+        tau = np.arange(1, n + 1, dtype=np.float32) / n
+        s = (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)[:, None]
+        rows = np.zeros((n + settle, self.cfg.action_dim), dtype=np.float32)
+        rows[:n, joints] = state[joints] + s * (self.ready[joints] - state[joints])
+        rows[n:, joints] = self.ready[joints]
+        rows[:, grippers] = 0.0
+        return rows

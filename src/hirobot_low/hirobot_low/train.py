@@ -128,6 +128,9 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     data = ChunkSamples((ds.episode(i) for ds, i in episodes[:n]), cfg, embed_labels,  # one full episode in memory at a time
                         words=words, words_share=words_share, seed=args.seed + rank)
     skills = sorted({lab for labels in data.labels for lab in labels})
+    # the pose the demos start from (recovery episodes start elsewhere; the median is the demos'): the
+    # runner starts picks there (policy.READY_COMMANDS)
+    ready_state = [round(float(x), 5) + 0.0 for x in np.median([s[0] for s in data.states], axis=0)]
     model = FlowVLA(cfg)
     model.set_normalization(**data.statistics())
     if args.init and not (out / "train_state.pt").is_file():
@@ -148,6 +151,7 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
 
     def save(ema, step):
         save_checkpoint(ema, out, meta={"domain": args.domain, "step": step, "episodes": n, "skills": skills,
+                                         "ready_state": ready_state,
                                          "synthetic_words_share": words_share})
 
     train(model, data, cfg, out, save, steps=args.steps, batch_size=args.batch_size, seed=args.seed,

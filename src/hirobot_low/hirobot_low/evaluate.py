@@ -4,6 +4,7 @@ For held-out seeds (layouts never seen in training: training uses seeds 0..N-1, 
 scripted task plan issues each atomic command in turn, like the paper's "expert human" high level;
 the policy executes it (a chunk every 0.1 s, receding horizon, each guided by the last) until the
 skill's goal holds or its time runs out, then the next command follows. Reports per-skill success and whole-task progress.
+Picks start from the ready pose as in the node (``LowLevelRunner``; ``--no-ready-pose``: the policy from wherever it is).
 ``--shuffle-order`` gives the objects in a random order instead of the plan's (farthest first, as in
 every demo): a high level may ask for any remaining object, so this measures whether the policy
 follows the command rather than the demos' habit.

@@ -20,7 +20,7 @@ GUIDE_TIME = 0.5  # flow time a guided chunk starts at (FlowVLA.predict_action_c
 # (measured in grocery: "go to the table" 0/20 guided, README)
 FRESH_COMMANDS = ("go to ",)
 # Every demo starts its first pick from one pose (the checkpoint's ``ready_state``) and every later one from
-# wherever the put before it ended; on 100 held-out seeds the policy took 68% of first picks and 23% of the
+# wherever the put before it ended; on 100 held-out seeds the policy took 68% of first picks and 14% of the
 # others, and with the arm put back in that pose before each pick 25 of 32 later ones (README). So a
 # pick that starts away from it is preceded by a scripted joint-space move there, and "go back to home
 # position" is that move: the learned policy acts only from where its demos acted.

@@ -187,7 +187,7 @@ def test_an_episode_repeats_whether_its_worker_built_the_models_for_it_or_had_th
 
         class Recording:
             def __init__(self, runner):
-                self.runner, self.cfg = runner, runner.cfg
+                self.runner, self.cfg, self.ready = runner, runner.cfg, runner.ready
 
             def chunk(self, *args, **kwargs):
                 out = self.runner.chunk(*args, **kwargs)

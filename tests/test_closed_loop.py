@@ -10,6 +10,7 @@ import numpy as np
 from conftest import ROOT, run_hirobot
 from hirobot_high.closed_loop import done_from_world, markdown, scenarios, summarize, task_progress
 from hirobot_high.intent import HOME, acceptable_commands, choice_specs
+from hirobot_low.policy import PICK_RETRY_SECONDS
 from hirobot_sim.expert import SHELF_STOP, run_task
 from hirobot_sim.tasks import make_task, score_world
 from hirobot_sim.world import World
@@ -109,6 +110,11 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
     again = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4",
                         "--scenarios", "pause_continue", "--methods", "oracle", "--workers", "1", "--out", str(out))
     assert "0 episodes to run" in again.stderr
+    # the rows say how the low level ran; resumed with missed picks retried otherwise, it is refused
+    assert rows["oracle"]["ready_pose"] is True and rows["oracle"]["pick_retry_s"] == PICK_RETRY_SECONDS
+    other = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4", "--pick-retry", "0",
+                        "--scenarios", "pause_continue", "--methods", "oracle", "--workers", "1", "--out", str(out))
+    assert other.returncode == 2 and "another --out" in other.stderr, other.stderr[-2000:]
     table = (tmp_path / "table.md").read_text()
     assert "| table_bussing | oracle | 1.00 | 0.00 |" in table
     assert "| table_bussing | oracle | pause_continue | 1.00 | 0.00 |" in table   # per scenario
@@ -187,7 +193,7 @@ def test_an_episode_repeats_whether_its_worker_built_the_models_for_it_or_had_th
 
         class Recording:
             def __init__(self, runner):
-                self.runner, self.cfg, self.ready = runner, runner.cfg, runner.ready
+                self.runner, self.cfg, self.execution = runner, runner.cfg, runner.execution
 
             def chunk(self, *args, **kwargs):
                 out = self.runner.chunk(*args, **kwargs)

@@ -205,6 +205,35 @@ def test_runner_starts_picks_from_the_ready_pose():
     world.close()
 
 
+def test_runner_retries_a_missed_pick_from_the_ready_pose():
+    """The shipped policy in a real MuJoCo world: a pick the policy has acted on for pick_retry_s starts
+    over with the scripted move to the ready pose (grippers open); a put never does, and 0 turns it off."""
+    from hirobot_low.policy import LowLevelRunner, READY_TOLERANCE
+    from hirobot_sim.world import World
+
+    def chunks_until_scripted(runner, world, command, limit):
+        """Chunks (0.1 s each) the policy acts on before the runner sends a scripted move, or None."""
+        ready, joints = runner.ready, list(range(6))
+        executed = None
+        for k in range(limit):
+            a, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), command, executed=executed)
+            gap = np.abs(a[:, joints] - ready[joints]).max(axis=1)
+            if k and np.all(a[:, 6] == 0.0) and np.all(np.diff(gap) <= 1e-6) and gap[0] > READY_TOLERANCE:
+                return k
+            for row in a[:5]:
+                world.step(row)
+            executed = 5
+        return None
+
+    for retry, command, expected in ((1.0, "pick", 10), (1.0, "put", None), (0.0, "pick", None)):
+        runner = LowLevelRunner("checkpoints/low_table_bussing", pick_retry_s=retry)
+        world = World("table_bussing", 1000)
+        obj = world.layout.objects[0]
+        label = f"pick up the {obj.color} {obj.kind}" if command == "pick" else "put the napkin in the trash bin"
+        assert chunks_until_scripted(runner, world, label, 16) == expected, (retry, command)
+        world.close()
+
+
 def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     from hirobot_low.evaluate import run_episode, summarize
     from hirobot_low.policy import LowLevelRunner

@@ -17,6 +17,7 @@ low_level:
     guide_time: 0.5           # each chunk starts from the rest of the last one at this flow time; 0: fresh chunks
     fresh_commands: ["go to "] # commands starting so are sampled fresh all the same (the base's drives)
     ready_pose: true          # picks start from the demos' start pose (a scripted move there first); home is that move
+    pick_retry_s: 5.0         # a pick acted on this long under one command has missed: it starts over from there; 0: never
 
 high_level:
   ros__parameters:

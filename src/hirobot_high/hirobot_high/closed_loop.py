@@ -36,6 +36,7 @@ import time
 import numpy as np
 import torch
 
+from hirobot_low.policy import PICK_RETRY_SECONDS, execution
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
@@ -52,12 +53,22 @@ ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolv
 HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"}  # method -> name in checkpoints/
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
+_low_options: dict = {}          # --pick-retry, set in every worker (use_checkpoints)
+_high_options: dict = {}         # --home-margin, likewise
 
 
-def use_checkpoints(replaced: dict[str, str]) -> None:
-    """Evaluate the checkpoints at these paths in place of the shipped ones of these names."""
+def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, home_margin: float | None = None) -> None:
+    """Evaluate the checkpoints at these paths in place of the shipped ones of these names;
+    ``pick_retry_s``: the low level's (LowLevelRunner; None: its default); ``home_margin``: the VLM's
+    (HighLevelRunner; None: off)."""
     _replaced.clear()
     _replaced.update(replaced)
+    _low_options.clear()
+    if pick_retry_s is not None:
+        _low_options["pick_retry_s"] = pick_retry_s
+    _high_options.clear()
+    if home_margin is not None:
+        _high_options["home_margin"] = home_margin
     _high.cache_clear()
     _low.cache_clear()
 
@@ -184,13 +195,13 @@ def _high(method: str, domain: str):
         from .data import domain_skills
         return ZeroShotHighLevel(domain_skills(domain), threads=1)
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1)
+    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1, **_high_options)
 
 
 @functools.lru_cache(maxsize=3)
 def _low(domain: str, method: str = ""):
     from hirobot_low.policy import LowLevelRunner
-    return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1)
+    return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1, **_low_options)
 
 
 def task_progress(layout, intent: dict, world) -> tuple[float, int]:
@@ -288,7 +299,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method), "ready_pose": low.ready is not None}
+            "checkpoints": episode_checkpoints(domain, method), **low.execution,
+            **({"home_margin": high.home_margin} if method in HIGH_CHECKPOINTS else {})}
 
 
 def _job(args):
@@ -397,6 +409,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=45.0, help="simulated seconds per episode")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="eval/results.jsonl")
+    ap.add_argument("--pick-retry", type=float, default=None, metavar="SECONDS",
+                    help="a pick the low level has acted on this long starts over from the ready pose "
+                         f"(0: never; default {PICK_RETRY_SECONDS:g})")
+    ap.add_argument("--home-margin", type=float, default=None, metavar="NATS",
+                    help="the VLM goes home while a pick is afforded only when it prefers home by this much "
+                         "(HighLevelRunner; default: off)")
+    ap.add_argument("--first-seed", type=int, default=1000,
+                    help="seeds from here (held-out: 1000+; training layouts, to tune on, are 0-299)")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
@@ -405,7 +425,7 @@ def main(argv=None) -> int:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
         ap.error(str(exc))
-    use_checkpoints(replaced)
+    use_checkpoints(replaced, args.pick_retry, args.home_margin)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
@@ -414,16 +434,21 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and r.get("checkpoints", this_run) != this_run:
             ap.error(f"{out} holds {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
                      "give this run another --out")
-        # rows from before the ready pose lack the field; the low level's behaviour differs with it
+        # what the low level does beside its policy (rows from before a field lack it: it was off then)
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
-        ready = "ready_state" in json.loads(config.read_text()).get("meta", {})
-        if r["method"] in args.methods.split(",") and r.get("ready_pose", False) != ready:
-            ap.error(f"{out} holds {r['method']} episodes run {'without' if ready else 'with'} the low level's "
-                     "ready pose: give this run another --out")
+        this_low = execution(json.loads(config.read_text()).get("meta", {}), **_low_options)
+        that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0)}
+        if r["method"] in args.methods.split(",") and that_low != this_low:
+            ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
+                     "give this run another --out")
+        if r["method"] in args.methods.split(",") and r["method"] in HIGH_CHECKPOINTS \
+                and r.get("home_margin") != args.home_margin:  # rows from before it: off
+            ap.error(f"{out} holds {r['method']} episodes run with home margin {r.get('home_margin')}, not "
+                     f"{args.home_margin}: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []
     for domain in args.domains.split(","):
-        for seed in range(1000, 1000 + args.episodes):
+        for seed in range(args.first_seed, args.first_seed + args.episodes):
             names = [s["name"] for s in scenarios(domain, sample_layout(domain, seed))]
             for name in names:
                 if args.scenarios and name not in args.scenarios.split(","):
@@ -433,7 +458,8 @@ def main(argv=None) -> int:
                         jobs.append((domain, method, name, seed, args.seconds, str(out.parent / "failures")))
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
-    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints, (replaced,)) as pool, \
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints,
+                                             (replaced, args.pick_retry, args.home_margin)) as pool, \
             open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")

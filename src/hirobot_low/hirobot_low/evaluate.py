@@ -163,7 +163,7 @@ _runner: LowLevelRunner | None = None  # one per worker process, built once (poo
 
 def _start_worker(checkpoint: str, ready_pose: bool = True) -> None:
     global _runner
-    _runner = LowLevelRunner(checkpoint, ready_pose=ready_pose)
+    _runner = LowLevelRunner(checkpoint, ready_pose=ready_pose, pick_retry_s=0)  # it times its own attempts
 
 
 def _job(args):

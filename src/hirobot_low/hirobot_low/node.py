@@ -5,7 +5,8 @@ Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/
 A new command triggers an inference at once; under the same command each chunk is guided by the
 rest of the previous one (parameter ``guide_time``, 0: off; ``fresh_commands``: never for these, the
 base's drives; LowLevelRunner; ``ready_pose``: a pick that starts away from the demos' start pose is
-preceded by a scripted move there, and "go back to home position" is that move). Missing cameras, odd
+preceded by a scripted move there, and "go back to home position" is that move; ``pick_retry_s``: a pick
+acted on this long under one command starts over from there, 0: never). Missing cameras, odd
 image sizes or encodings and NaN states are logged and skipped; the node keeps running. Logs chunk
 latency p50/p95 every 10 s.
 """
@@ -25,7 +26,7 @@ from hirobot_common import topics
 from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, Command
 
-from .policy import FRESH_COMMANDS, GUIDE_TIME, LowLevelRunner
+from .policy import FRESH_COMMANDS, GUIDE_TIME, PICK_RETRY_SECONDS, LowLevelRunner
 
 CONTROL_PERIOD = 0.02  # the robot bridge executes chunks at 50 Hz
 
@@ -40,6 +41,7 @@ class LowLevelNode(Node):
         self.declare_parameter("guide_time", GUIDE_TIME)
         self.declare_parameter("fresh_commands", list(FRESH_COMMANDS))  # command prefixes never guided
         self.declare_parameter("ready_pose", True)
+        self.declare_parameter("pick_retry_s", PICK_RETRY_SECONDS)
         p = self.get_parameter
         checkpoint = pathlib.Path(p("checkpoint").value)
         if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
@@ -47,7 +49,8 @@ class LowLevelNode(Node):
         self.runner = LowLevelRunner(str(checkpoint), threads=int(p("threads").value),
                                      guide_time=float(p("guide_time").value),
                                      fresh_commands=tuple(p("fresh_commands").value),
-                                     ready_pose=bool(p("ready_pose").value))
+                                     ready_pose=bool(p("ready_pose").value),
+                                     pick_retry_s=float(p("pick_retry_s").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None

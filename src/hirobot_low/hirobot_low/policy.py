@@ -28,7 +28,21 @@ READY_COMMANDS = ("pick up ",)
 HOME_COMMAND = "go back to home position"
 READY_SECONDS, SETTLE_SECONDS = 1.0, 0.2  # the expert's own go-home time; then a still moment to settle
 READY_TOLERANCE = 0.05  # rad: any arm joint farther than this from the ready pose counts as away
+# A pick the policy has acted on this long under one command has missed (a grasp takes it 2-3 s, and the
+# high level then asks for the put): it starts over, from the ready pose again, as the skill evaluation
+# retries a missed pick. Kept, a missed pick went on to the episode's end (README: closed loop).
+PICK_RETRY_SECONDS = 5.0
 CONTROL_HZ = 50
+
+
+def execution(meta: dict, ready_pose: bool = True, pick_retry_s: float = PICK_RETRY_SECONDS) -> dict:
+    """What a runner on a checkpoint with this ``meta`` (its config.json's) does beside its learned
+    policy, as evaluation results record it: {"ready_pose": bool, "pick_retry_s": seconds, 0 never}.
+    Both need the checkpoint's ``ready_state``."""
+    if pick_retry_s < 0:
+        raise ValueError(f"pick_retry_s must be 0 (never) or more, not {pick_retry_s}")
+    ready = bool(ready_pose) and meta.get("ready_state") is not None
+    return {"ready_pose": ready, "pick_retry_s": float(pick_retry_s) if ready else 0.0}
 
 
 class LowLevelRunner:
@@ -36,10 +50,13 @@ class LowLevelRunner:
     one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09),
     except for commands that start with one of ``fresh_commands``. ``ready_pose``: picks start from the
     pose the demos' first picks start from (``READY_COMMANDS``), reached by a scripted move; off, or for a
-    checkpoint without a ``ready_state``, every command is the learned policy's."""
+    checkpoint without a ``ready_state``, every command is the learned policy's. ``pick_retry_s``: a pick
+    the policy has acted on this long without the command changing starts over from the ready pose
+    (needs it; 0: never)."""
 
     def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME,
-                 fresh_commands: tuple = FRESH_COMMANDS, ready_pose: bool = True):
+                 fresh_commands: tuple = FRESH_COMMANDS, ready_pose: bool = True,
+                 pick_retry_s: float = PICK_RETRY_SECONDS):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_policy(checkpoint)
@@ -48,9 +65,12 @@ class LowLevelRunner:
         self.fresh_commands = tuple(fresh_commands)
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
-        ready = self.meta.get("ready_state") if ready_pose else None
-        self.ready = None if ready is None else np.asarray(ready, dtype=np.float32)[: self.cfg.state_dim]
+        self.execution = execution(self.meta, ready_pose, pick_retry_s)
+        self.ready = np.asarray(self.meta["ready_state"], dtype=np.float32)[: self.cfg.state_dim] \
+            if self.execution["ready_pose"] else None
+        self.pick_retry_s = self.execution["pick_retry_s"]
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
+        self._acted = 0  # control rows the policy itself has acted on under the current command
 
     def text(self, command: str) -> torch.Tensor:
         if command not in self._text:
@@ -71,7 +91,15 @@ class LowLevelRunner:
         t0 = time.perf_counter()
         new_command = executed is None or self._last is None or self._last[0] != command
         if self.ready is not None:
-            moved, arrived = self._scripted(state, command, new_command, executed)
+            if not new_command and self._move is None:
+                self._acted += executed
+            retry = self.pick_retry_s > 0 and command.startswith(READY_COMMANDS) \
+                and self._acted >= self.pick_retry_s * CONTROL_HZ
+            if new_command or retry:
+                self._acted = 0
+            if retry:
+                executed = None  # the new try is not guided by the missed one
+            moved, arrived = self._scripted(state, command, new_command or retry, executed)
             if moved is not None:
                 self._last = (command, moved)
                 return moved, time.perf_counter() - t0

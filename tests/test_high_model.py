@@ -455,21 +455,3 @@ def test_command_loss_weight_weighs_the_command_tokens_in_either_answer_order(ut
         weight += sum(w)
     assert losses[4.0] == pytest.approx(total / weight, rel=1e-5)
     assert losses[4.0] != pytest.approx(losses[1.0], rel=1e-3)
-
-
-def test_going_home_with_a_pick_afforded_needs_the_home_margin():
-    """The shipped VLM on a real rendered table, told "that's all": it goes home, and keeps to it under
-    a margin it clears; a margin no command can clear gives its likeliest afforded pick instead."""
-    from hirobot_high.intent import HOME
-    from hirobot_sim.world import World
-
-    world = World("table_bussing", 1000)
-    image, state = world.render("front"), world.state()
-    turns = [["user", "clean up the table"], ["command", "pick up the beige napkin"],
-             ["command", "put the napkin in the trash bin"], ["user", "that's all, no more"]]
-    on_table = {f"pick up the {o.color} {o.kind}" for o in world.layout.objects}
-    world.close()
-    decided = {m: HighLevelRunner("checkpoints/high", "table_bussing", home_margin=m).decide(image, turns, state=state)
-               for m in (None, -1e9, 1.0, 1e9)}
-    assert all(decided[m].command == HOME for m in (None, -1e9, 1.0))
-    assert decided[1e9].command in on_table and decided[1e9].utterance

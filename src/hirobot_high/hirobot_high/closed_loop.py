@@ -54,21 +54,16 @@ HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
 _low_options: dict = {}          # --pick-retry, set in every worker (use_checkpoints)
-_high_options: dict = {}         # --home-margin, likewise
 
 
-def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, home_margin: float | None = None) -> None:
+def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None) -> None:
     """Evaluate the checkpoints at these paths in place of the shipped ones of these names;
-    ``pick_retry_s``: the low level's (LowLevelRunner; None: its default); ``home_margin``: the VLM's
-    (HighLevelRunner; None: off)."""
+    ``pick_retry_s``: the low level's (LowLevelRunner; None: its default)."""
     _replaced.clear()
     _replaced.update(replaced)
     _low_options.clear()
     if pick_retry_s is not None:
         _low_options["pick_retry_s"] = pick_retry_s
-    _high_options.clear()
-    if home_margin is not None:
-        _high_options["home_margin"] = home_margin
     _high.cache_clear()
     _low.cache_clear()
 
@@ -195,7 +190,7 @@ def _high(method: str, domain: str):
         from .data import domain_skills
         return ZeroShotHighLevel(domain_skills(domain), threads=1)
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1, **_high_options)
+    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1)
 
 
 @functools.lru_cache(maxsize=3)
@@ -299,8 +294,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method), **low.execution,
-            **({"home_margin": high.home_margin} if method in HIGH_CHECKPOINTS else {})}
+            "checkpoints": episode_checkpoints(domain, method), **low.execution}
 
 
 def _job(args):
@@ -412,9 +406,6 @@ def main(argv=None) -> int:
     ap.add_argument("--pick-retry", type=float, default=None, metavar="SECONDS",
                     help="a pick the low level has acted on this long starts over from the ready pose "
                          f"(0: never; default {PICK_RETRY_SECONDS:g})")
-    ap.add_argument("--home-margin", type=float, default=None, metavar="NATS",
-                    help="the VLM goes home while a pick is afforded only when it prefers home by this much "
-                         "(HighLevelRunner; default: off)")
     ap.add_argument("--first-seed", type=int, default=1000,
                     help="seeds from here (held-out: 1000+; training layouts, to tune on, are 0-299)")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
@@ -425,7 +416,7 @@ def main(argv=None) -> int:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
         ap.error(str(exc))
-    use_checkpoints(replaced, args.pick_retry, args.home_margin)
+    use_checkpoints(replaced, args.pick_retry)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
@@ -441,10 +432,6 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and that_low != this_low:
             ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")
-        if r["method"] in args.methods.split(",") and r["method"] in HIGH_CHECKPOINTS \
-                and r.get("home_margin") != args.home_margin:  # rows from before it: off
-            ap.error(f"{out} holds {r['method']} episodes run with home margin {r.get('home_margin')}, not "
-                     f"{args.home_margin}: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []
     for domain in args.domains.split(","):
@@ -459,7 +446,7 @@ def main(argv=None) -> int:
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints,
-                                             (replaced, args.pick_retry, args.home_margin)) as pool, \
+                                             (replaced, args.pick_retry)) as pool, \
             open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")

@@ -22,7 +22,6 @@ from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
-from .intent import HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import CLARIFY, replies
 
@@ -109,14 +108,11 @@ class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
     in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
     well; README: it is what makes the pretrained eyes count). ``constrain_utterances``: say only p_gen's
-    replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy).
-    ``home_margin`` (nats; None: off): going home while a pick is afforded needs the VLM to score the
-    whole home command this much above its likeliest afforded pick, else the pick is the command. In
-    the closed loop the first home with work left was a near tie that the history then kept (README)."""
+    replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
-                 utterance_beams: int = 4, home_margin: float | None = None):
+                 utterance_beams: int = 4):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -134,7 +130,6 @@ class HighLevelRunner:
         if utterance_beams < 1:
             raise ValueError(f"utterance_beams must be at least 1, not {utterance_beams}")
         self.utterance_beams = utterance_beams
-        self.home_margin = home_margin
         self.affordances = (affordances and self.model.scene_head is not None
                             and domain in self.meta.get("affordance_domains", [domain]))
         self.affordance_threshold = affordance_threshold
@@ -174,7 +169,7 @@ class HighLevelRunner:
                     return phrases.labels[tuple(ids)], len(ids) + 1
                 ids.append(choice)
 
-        def decode_best(phrases: PhraseTrie) -> tuple[str, int, float]:
+        def decode_best(phrases: PhraseTrie) -> tuple[str, int]:
             """The phrase of highest log-likelihood, by beam search in the trie. Greedy, a first word that
             misses ("Sorry" for "Ok, I'll stop here.") would hold the rest of the answer to the sentences
             that start with it, and one of those (asking to repeat) is then said while the robot acts."""
@@ -199,28 +194,13 @@ class HighLevelRunner:
                 dec["token"] = torch.tensor([ids[-1] for _, ids, _ in beams], dtype=torch.long)
                 dec["cache"] = [(k[rows], v[rows]) for k, v in cache]
                 dec["mask"] = mask[rows]
-            score, ids, dec["cache"], dec["mask"] = best
+            _, ids, dec["cache"], dec["mask"] = best
             dec["token"] = torch.tensor([sep])
-            return phrases.labels[tuple(ids)], len(ids) + 1, score
-
-        def home_or_pick(start: dict, after_home: dict, home_tokens: int) -> tuple[str, int]:
-            """HOME, or the likeliest afforded pick where home does not win by ``home_margin``."""
-            picks = [label for label in trie.labels.values() if label.startswith("pick up ")]
-            if not picks:
-                dec.update(after_home)
-                return HOME, home_tokens
-            dec.update(start)
-            *_, home_score = decode_best(PhraseTrie([HOME], self.index))
-            dec.update(start)
-            pick, tokens, pick_score = decode_best(PhraseTrie(picks, self.index))
-            if home_score - pick_score >= self.home_margin:
-                dec.update(after_home)
-                return HOME, home_tokens
-            return pick, tokens
+            return phrases.labels[tuple(ids)], len(ids) + 1
 
         def decode_utterance() -> tuple[str, int]:
             if self.reply_trie is not None:
-                return decode_best(self.reply_trie)[:2]
+                return decode_best(self.reply_trie)
             ids = []
             for _ in range(self.cfg.max_utterance_tokens):
                 choice = int(next_logits().argmax())
@@ -232,10 +212,7 @@ class HighLevelRunner:
             return tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in ids])), len(ids) + 1
 
         said = decode_utterance() if self.cfg.utterance_first else None
-        start = dict(dec)
         command, cmd_tokens = decode_in(trie)
-        if command == HOME and self.home_margin is not None:
-            command, cmd_tokens = home_or_pick(start, dict(dec), cmd_tokens)
         t_cmd = time.perf_counter() - t0
         if on_command is not None:
             on_command(command)

@@ -30,7 +30,8 @@ READY_SECONDS, SETTLE_SECONDS = 1.0, 0.2  # the expert's own go-home time; then 
 READY_TOLERANCE = 0.05  # rad: any arm joint farther than this from the ready pose counts as away
 # A pick the policy has acted on this long under one command has missed (a grasp takes it 2-3 s, and the
 # high level then asks for the put): it starts over, from the ready pose again, as the skill evaluation
-# retries a missed pick. Kept, a missed pick went on to the episode's end (README: closed loop).
+# retries a missed pick. Kept, a missed pick mostly went on to the episode's end (closed loop, oracle
+# high level, 80 bussing episodes: 37 of the 46 picks kept 12 s or more; retried, TP 0.51 -> 0.69, README).
 PICK_RETRY_SECONDS = 5.0
 CONTROL_HZ = 50
 

@@ -252,26 +252,3 @@ def test_oversampling_repeats_one_scenario_and_refuses_a_bad_spec():
     for bad in ("negative=2", "negative_task", "negative_task=0", "negative_task=x"):
         with pytest.raises(ValueError, match="SCENARIO=K"):
             oversample(examples, bad)
-
-
-def test_an_unasked_home_in_the_history_keeps_the_oracles_pick():
-    """A home nobody asked for goes in after a put, only where work is left and the words never said to
-    stop or wait; the label stays the oracle's pick, which the state still asks for."""
-    import random
-
-    from hirobot_high.intent import HOME
-
-    rng, made, refused = random.Random(0), 0, collections.Counter()
-    for layout, done, examples in walk(Generator(seed=2), "table_bussing"):
-        for ex in examples:
-            turns = pgen.unasked_home(ex, rng)
-            stops = any(op[0] in ("pause", "finish") for op in ex.intent["ops"])
-            if turns is None:
-                refused["stop words" if stops else "no pick" if not ex.command.startswith("pick up ") else "no put"] += 1
-                continue
-            assert not stops and ex.command.startswith("pick up ")
-            at = turns.index(["command", HOME])
-            assert turns[:at] + turns[at + 1:] == ex.turns and turns[at - 1][1].startswith("put ")
-            assert ex.command == next_command(layout, ex.intent, done) != HOME
-            made += 1
-    assert made > 20 and refused["stop words"] and refused["no pick"], (made, refused)

@@ -22,7 +22,7 @@ from hirobot_sim.tasks import TASKS, make_task
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
 from .modeling_hi_vlm import CLS, PAD, ROLES, SEP
-from .pgen import FAILED_ATTEMPT_SHARE, SCENARIOS, UNASKED_HOME_SHARE, Example, Generator, failed_attempt, unasked_home
+from .pgen import FAILED_ATTEMPT_SHARE, SCENARIOS, Example, Generator, failed_attempt
 
 MARGIN_STEPS = 10  # frames this close (0.2 s) to a skill boundary are ambiguous: not used
 
@@ -226,8 +226,6 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
                 ex.episode, ex.frame = ep.name, frame
                 if synthetic and not evaluation and rng.random() < FAILED_ATTEMPT_SHARE:
                     ex.turns = failed_attempt(layout, ex, rng) or ex.turns
-                if synthetic and not evaluation and rng.random() < UNASKED_HOME_SHARE:
-                    ex.turns = unasked_home(ex, rng) or ex.turns
                 # the ongoing command was already issued (the node's history holds it from the moment
                 # it is sent): keep issuing it. Any acceptable ongoing command, not only the oracle's
                 # first choice: else a pick in the history almost always meant "picked", and the model

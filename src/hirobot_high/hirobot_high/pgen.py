@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 from hirobot_sim.scene import Layout
 
-from .intent import HOME, IntentError, acceptable_commands, apply_intent, held_object, remaining_steps, select
+from .intent import IntentError, acceptable_commands, apply_intent, held_object, remaining_steps, select
 
 SCENARIOS = ("task_prompt", "implicit_request", "specific_constraint", "multi_stage", "negative_task",
              "situated_correction", "addition", "stop", "pause", "continue", "unclear")
@@ -291,7 +291,6 @@ FOLLOW_UP_SHARE = 0.3
 NEGATIVE_NEXT_SHARE = 0.5  # how often a training "don't touch X" names the object the plan would take next
 FAILED_ATTEMPT_SHARE = 0.25  # how often a training conversation's history holds a missed pick (failed_attempt)
 ALIAS_SHARE = 0.3  # how often training words name an object by one of the catalog's other words for it
-UNASKED_HOME_SHARE = 0.1  # how often a training history holds a home nobody asked for (unasked_home)
 
 
 def failed_attempt(layout: Layout, ex: Example, rng: random.Random) -> list | None:
@@ -321,20 +320,6 @@ def failed_attempt(layout: Layout, ex: Example, rng: random.Random) -> list | No
     if rng.random() < 0.5:
         attempt.append(["command", place_label(layout, obj, spec.targets[obj], first_bread=False)])
     return ex.turns[:at] + attempt + ex.turns[at:]
-
-
-def unasked_home(ex: Example, rng: random.Random) -> list | None:
-    """``ex``'s turns with "go back to home position" after one of its puts, where the words never asked
-    to stop or wait, and its label a pick: work is left, and the label stays the oracle's. Written from
-    demos alone, home in the history always meant the task was over or paused; in the closed loop the
-    VLM went home after a put with work left, then kept it (README). None where that does not fit."""
-    if not ex.command.startswith("pick up ") or any(op[0] in ("pause", "finish") for op in ex.intent["ops"]):
-        return None
-    spots = [i + 1 for i, (role, text) in enumerate(ex.turns) if role == "command" and text.startswith("put ")]
-    if not spots:
-        return None
-    at = rng.choice(spots)
-    return ex.turns[:at] + [["command", HOME]] + ex.turns[at:]
 
 
 def _alias(layout: Layout, obj_id: str, rng: random.Random, evaluation: bool) -> str | None:

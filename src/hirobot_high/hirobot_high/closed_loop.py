@@ -36,7 +36,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_low.policy import PICK_RETRY_SECONDS, execution
+from hirobot_low.policy import PICK_RETRY_SECONDS, LowLevelRunner, execution
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
@@ -195,7 +195,6 @@ def _high(method: str, domain: str):
 
 @functools.lru_cache(maxsize=3)
 def _low(domain: str, method: str = ""):
-    from hirobot_low.policy import LowLevelRunner
     return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1, **_low_options)
 
 

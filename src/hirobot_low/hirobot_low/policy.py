@@ -69,7 +69,6 @@ class LowLevelRunner:
         self.execution = execution(self.meta, ready_pose, pick_retry_s)
         self.ready = np.asarray(self.meta["ready_state"], dtype=np.float32)[: self.cfg.state_dim] \
             if self.execution["ready_pose"] else None
-        self.pick_retry_s = self.execution["pick_retry_s"]
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
         self._acted = 0  # control rows the policy itself has acted on under the current command
 
@@ -94,8 +93,8 @@ class LowLevelRunner:
         if self.ready is not None:
             if not new_command and self._move is None:
                 self._acted += executed
-            retry = self.pick_retry_s > 0 and command.startswith(READY_COMMANDS) \
-                and self._acted >= self.pick_retry_s * CONTROL_HZ
+            retry_s = self.execution["pick_retry_s"]
+            retry = retry_s > 0 and command.startswith(READY_COMMANDS) and self._acted >= retry_s * CONTROL_HZ
             if new_command or retry:
                 self._acted = 0
             if retry:

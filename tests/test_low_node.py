@@ -231,6 +231,7 @@ def test_runner_retries_a_missed_pick_from_the_ready_pose():
         obj = world.layout.objects[0]
         label = f"pick up the {obj.color} {obj.kind}" if command == "pick" else "put the napkin in the trash bin"
         assert chunks_until_scripted(runner, world, label, 16) == expected, (retry, command)
+        assert runner.retries == (expected is not None)  # what the node logs
         world.close()
 
 

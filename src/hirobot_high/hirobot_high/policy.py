@@ -173,6 +173,7 @@ class HighLevelRunner:
             """The phrase of highest log-likelihood, by beam search in the trie. Greedy, a first word that
             misses ("Sorry" for "Ok, I'll stop here.") would hold the rest of the answer to the sentences
             that start with it, and one of those (asking to repeat) is then said while the robot acts."""
+            start = dec["pos"]
             beams = [(0.0, [], phrases.root)]  # (log-likelihood, ids, trie node), all equally long
             best = None                        # (log-likelihood, ids, cache, mask) of a finished phrase
             while beams:
@@ -195,7 +196,8 @@ class HighLevelRunner:
                 dec["cache"] = [(k[rows], v[rows]) for k, v in cache]
                 dec["mask"] = mask[rows]
             _, ids, dec["cache"], dec["mask"] = best
-            dec["token"] = torch.tensor([sep])
+            # what follows goes on after this phrase's [SEP], not after the longest beam tried
+            dec["token"], dec["pos"] = torch.tensor([sep]), start + len(ids) + 1
             return phrases.labels[tuple(ids)], len(ids) + 1
 
         def decode_utterance() -> tuple[str, int]:

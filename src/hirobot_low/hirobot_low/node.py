@@ -100,12 +100,16 @@ class LowLevelNode(Node):
         t = stamp.sec + stamp.nanosec * 1e-9
         # the rows of the latest chunk the robot has played since: the new chunk continues from there
         executed = None if self.last_stamp is None or t < self.last_stamp else round((t - self.last_stamp) / CONTROL_PERIOD)
+        retries = self.runner.retries
         try:
             actions, seconds = self.runner.chunk({c: self.images[c][1] for c in self.runner.cfg.cameras}, state,
                                                  self.command.skill, executed=executed)
         except (ValueError, KeyError) as exc:
             self.warn("input", f"no chunk: {exc}")
             return
+        if self.runner.retries > retries:
+            self.get_logger().info(f"'{self.command.skill}' has not held in {self.runner.execution['pick_retry_s']:g} s: "
+                                   "starting it over from the ready pose")
         if not np.isfinite(actions).all():
             self.warn("nan", "the policy produced NaN actions: chunk dropped")
             return

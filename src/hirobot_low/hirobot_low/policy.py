@@ -71,6 +71,7 @@ class LowLevelRunner:
             if self.execution["ready_pose"] else None
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
         self._acted = 0  # control rows the policy itself has acted on under the current command
+        self.retries = 0  # picks started over so far (pick_retry_s), for the node's log
 
     def text(self, command: str) -> torch.Tensor:
         if command not in self._text:
@@ -99,6 +100,7 @@ class LowLevelRunner:
                 self._acted = 0
             if retry:
                 executed = None  # the new try is not guided by the missed one
+                self.retries += 1
             moved, arrived = self._scripted(state, command, new_command or retry, executed)
             if moved is not None:
                 self._last = (command, moved)

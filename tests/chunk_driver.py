@@ -22,9 +22,13 @@ from hirobot_msgs.msg import ActionChunk
 def main() -> int:
     with ros_context():
         node = rclpy.create_node("chunk_driver")
-        samples = []
-        node.create_subscription(JointState, topics.JOINT_STATES,
-                                 lambda m: samples.append((time.monotonic(), list(m.position))),
+        samples, grips = [], set()  # grips: (names, efforts) as published, once each
+
+        def on_state(m):
+            samples.append((time.monotonic(), list(m.position)))
+            grips.add((tuple(m.name), tuple(m.effort)))
+
+        node.create_subscription(JointState, topics.JOINT_STATES, on_state,
                                  QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
         pub = node.create_publisher(ActionChunk, topics.ACTION_CHUNK, 5)
         deadline = time.monotonic() + 30
@@ -65,7 +69,8 @@ def main() -> int:
                 send(np.tile(q0, (10, 1)), "wrong_size", data=[0.0] * 13)
                 sent.add("bad")
             rclpy.spin_once(node, timeout_sec=0.005)
-        print(json.dumps({"t0": t0, "phases": phases, "samples": [(t - t0, q) for t, q in samples if t >= t0 - 0.2]}))
+        print(json.dumps({"t0": t0, "phases": phases, "samples": [(t - t0, q) for t, q in samples if t >= t0 - 0.2],
+                          "grips": sorted(grips)}))
         node.destroy_node()
     return 0
 

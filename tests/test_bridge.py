@@ -43,6 +43,9 @@ def test_bridge_executes_switches_holds_and_survives_bad_chunks(spawn):
     bridge.wait_for("rejected action chunk for 'wrong_dim': action_dim 14 but this robot takes 7-D actions")
     bridge.wait_for("rejected action chunk for 'wrong_size': data has 13 values, expected horizon x action_dim = 70")
     assert bridge.popen.poll() is None
+    # the joint states carry the gripper's object detection as its effort: nothing held here
+    assert [(list(names), list(efforts)) for names, efforts in run["grips"]] == \
+        [(["j1", "j2", "j3", "j4", "j5", "j6", "gripper"], [0.0] * 7)], run["grips"]
 
 
 def test_reset_service_switches_episodes_and_refuses_bad_ones(spawn):
@@ -61,3 +64,16 @@ def test_bridge_reports_bad_parameters(tmp_path):
 
     bad = subprocess.run([*map(str, BRIDGE[:2]), "-p", "domain:=kitchen"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown domain 'kitchen'" in bad.stdout + bad.stderr
+
+
+def test_gripper_holding_reads_joint_efforts():
+    from hirobot_common.ros_util import gripper_holding
+
+    names = ["j1", "j2", "gripper"]
+    assert gripper_holding(names, [0.0, 0.0, 1.0]) is True
+    assert gripper_holding(names, [3.0, 2.0, 0.0]) is False  # arm joints' efforts are not grips
+    assert gripper_holding(["l_gripper", "r_gripper"], [0.0, 1.0]) is True
+    assert gripper_holding(names, []) is None  # a driver that reports no efforts
+    assert gripper_holding(names, [0.0, 1.0]) is None  # efforts that do not match the names
+    assert gripper_holding(names, [0.0, 0.0, float("nan")]) is None
+    assert gripper_holding(["j1"], [1.0]) is None  # no gripper joint

@@ -115,6 +115,10 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
     other = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4", "--pick-retry", "0",
                         "--scenarios", "pause_continue", "--methods", "oracle", "--workers", "1", "--out", str(out))
     assert other.returncode == 2 and "another --out" in other.stderr, other.stderr[-2000:]
+    assert rows["hi_robot"]["gripper_feedback"] is True  # and so without the gripper's object detection
+    blind = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4", "--no-gripper-feedback",
+                        "--scenarios", "pause_continue", "--methods", "hi_robot", "--workers", "1", "--out", str(out))
+    assert blind.returncode == 2 and "gripper_feedback" in blind.stderr, blind.stderr[-2000:]
     table = (tmp_path / "table.md").read_text()
     assert "| table_bussing | oracle | 1.00 | 0.00 |" in table
     assert "| table_bussing | oracle | pause_continue | 1.00 | 0.00 |" in table   # per scenario

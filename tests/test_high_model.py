@@ -304,6 +304,17 @@ def test_commands_keep_to_what_the_grounding_head_sees(tmp_path):
     assert "put the plate in the bussing box" not in missed and "pick up the blue plate" in missed
     held = affordable_skills(skills, labels, torch.tensor([0.1, 0.2, 0.2]), issued=tried, gate_puts=True)
     assert "put the plate in the bussing box" in held and "pick up the blue plate" not in held
+    # the gripper's object detection, where the robot has one, decides the gate in place of the head,
+    # which lags the grasp: holding, the put even while the head still sees the plate, and no pick at
+    # all (not the one under way either); empty, no put even once the head sees the plate gone
+    full = affordable_skills(skills, labels, scene, issued=tried[:1], gate_puts=True, holding=True)
+    assert full == ["put the plate in the bussing box", "go back to home position"]
+    empty = affordable_skills(skills, labels, torch.tensor([0.1, 0.2, 0.2]), issued=tried, gate_puts=True, holding=False)
+    assert "put the plate in the bussing box" not in empty and "go back to home position" in empty
+    assert affordable_skills(skills, labels, scene, issued=tried, gate_puts=True, holding=None) == missed
+    # without the gate (domains where it was not measured) the gripper changes nothing
+    assert affordable_skills(skills, labels, scene, issued=tried, holding=True) == \
+        affordable_skills(skills, labels, scene, issued=tried)
 
     # wired into decoding: a head that sees no red bowl never lets the model ask for it
     torch.manual_seed(1)

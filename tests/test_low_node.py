@@ -211,12 +211,13 @@ def test_runner_retries_a_missed_pick_from_the_ready_pose():
     from hirobot_low.policy import LowLevelRunner, READY_TOLERANCE
     from hirobot_sim.world import World
 
-    def chunks_until_scripted(runner, world, command, limit):
+    def chunks_until_scripted(runner, world, command, limit, holding=None):
         """Chunks (0.1 s each) the policy acts on before the runner sends a scripted move, or None."""
         ready, joints = runner.ready, list(range(6))
         executed = None
         for k in range(limit):
-            a, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), command, executed=executed)
+            a, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), command, executed=executed,
+                                holding=holding)
             gap = np.abs(a[:, joints] - ready[joints]).max(axis=1)
             if k and np.all(a[:, 6] == 0.0) and np.all(np.diff(gap) <= 1e-6) and gap[0] > READY_TOLERANCE:
                 return k
@@ -225,12 +226,14 @@ def test_runner_retries_a_missed_pick_from_the_ready_pose():
             executed = 5
         return None
 
-    for retry, command, expected in ((1.0, "pick", 10), (1.0, "put", None), (0.0, "pick", None)):
+    # and a pick whose gripper reports holding something has not missed (the gripper's object detection)
+    for retry, command, expected, holding in ((1.0, "pick", 10, None), (1.0, "put", None, None), (0.0, "pick", None, None),
+                                              (1.0, "pick", None, True), (1.0, "pick", 10, False)):
         runner = LowLevelRunner("checkpoints/low_table_bussing", pick_retry_s=retry)
         world = World("table_bussing", 1000)
         obj = world.layout.objects[0]
         label = f"pick up the {obj.color} {obj.kind}" if command == "pick" else "put the napkin in the trash bin"
-        assert chunks_until_scripted(runner, world, label, 16) == expected, (retry, command)
+        assert chunks_until_scripted(runner, world, label, 16, holding) == expected, (retry, command, holding)
         assert runner.retries == (expected is not None)  # what the node logs
         world.close()
 

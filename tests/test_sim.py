@@ -245,3 +245,30 @@ def test_utensils_look_apart_but_weigh_and_collide_as_their_box():
             x, y = int((u + 1) / 2 * plain.shape[1]), int((v + 1) / 2 * plain.shape[0])
             assert changed[max(0, y - 8):y + 8, max(0, x - 8):x + 8].sum() > 8, o.kind
     world.close()
+
+
+@pytest.mark.parametrize("domain", ["table_bussing", "sandwich"])
+def test_the_gripper_reports_what_it_holds_as_its_effort(domain):
+    """The sim's fingers pass through objects, so the joint positions cannot tell a grasp that holds from
+    one that missed; a real gripper's object detection can: World.grasping, and the gripper joints'
+    efforts the bridge publishes."""
+    world = World(domain, 1000, render=False)
+    names = world.joint_names()
+    grippers = [i for i, n in enumerate(names) if n.endswith("gripper")]
+    assert len(grippers) == len(world.arms) and world.joint_efforts().shape == (len(names),)
+    assert not world.grasping().any() and not world.joint_efforts().any()
+    obj = next(o.id for o in world.layout.objects if o.kind != "basket")
+    world.hold(len(world.arms) - 1, obj)
+    assert world.grasping().tolist() == [0.0] * (len(world.arms) - 1) + [1.0]
+    assert world.joint_efforts()[grippers].tolist() == world.grasping().tolist()
+    assert world.joint_efforts().sum() == 1.0  # only the gripper's
+    closed = world.hold_action()
+    closed[grippers[-1]] = 1.0
+    world.step(closed)
+    assert world.grasping()[-1] == 1.0  # still closed on it
+    opened = closed.copy()
+    opened[grippers[-1]] = 0.0
+    world.step(opened)
+    assert not world.grasping().any() and not world.joint_efforts().any()  # let go
+    world.close()
+

@@ -65,6 +65,16 @@ class Throttle:
         return False
 
 
+def gripper_holding(names, efforts) -> bool | None:
+    """Whether a gripper holds something, from a JointState's names and efforts (the robot bridge reports
+    each gripper's grip as its effort, 1 while it holds an object); None where the driver reports no
+    gripper efforts (then nothing is decided by it)."""
+    grips = [float(e) for n, e in zip(names, efforts) if str(n).endswith("gripper")]
+    if not grips or len(efforts) != len(names) or not all(e == e for e in grips):  # e == e: not NaN
+        return None
+    return max(grips) > 0.5
+
+
 def safe_subscription(node: Node, msg_class: Type, topic: str, callback: Callable, qos: QoSProfile | int,
                       on_malformed: Callable | None = None):
     """Subscribe so that no single message can kill the node.

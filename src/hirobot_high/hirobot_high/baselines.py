@@ -26,9 +26,9 @@ class ZeroShotHighLevel:
         self.encoder = encoder()
         self.skill_vectors = self.encoder(self.skills)
 
-    def decide(self, image, turns: list, on_command=None, state=None) -> Decision:
-        """As HighLevelRunner.decide; the image and the joint state are not looked at (the paper's
-        GPT-4o baseline chose from the skill list by the words alone)."""
+    def decide(self, image, turns: list, on_command=None, state=None, holding=None) -> Decision:
+        """As HighLevelRunner.decide; the image, the joint state and the gripper are not looked at (the
+        paper's GPT-4o baseline chose from the skill list by the words alone)."""
         t0 = time.perf_counter()
         said = " ".join(text for who, text in turns if who == "user") or "help"
         done = {text for who, text in turns if who == "command"}

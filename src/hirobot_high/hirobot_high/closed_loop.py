@@ -54,14 +54,18 @@ HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
 _low_options: dict = {}          # --pick-retry, set in every worker (use_checkpoints)
+_robot = {"gripper_feedback": True}  # --no-gripper-feedback, set in every worker (use_checkpoints)
 
 
-def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None) -> None:
+def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, gripper_feedback: bool = True) -> None:
     """Evaluate the checkpoints at these paths in place of the shipped ones of these names;
-    ``pick_retry_s``: the low level's (LowLevelRunner; None: its default)."""
+    ``pick_retry_s``: the low level's (LowLevelRunner; None: its default); ``gripper_feedback``: both
+    levels are told whether the gripper holds an object (World.grasping), as the bridge's joint
+    efforts tell the nodes."""
     _replaced.clear()
     _replaced.update(replaced)
     _low_options.clear()
+    _robot["gripper_feedback"] = gripper_feedback
     if pick_retry_s is not None:
         _low_options["pick_retry_s"] = pick_retry_s
     _high.cache_clear()
@@ -209,6 +213,11 @@ def task_progress(layout, intent: dict, world) -> tuple[float, int]:
     return result.progress, len(result.violations)
 
 
+def holding(world) -> bool | None:
+    """What the gripper's object detection says (None: the robot is run without it)."""
+    return bool(world.grasping().any()) if _robot["gripper_feedback"] else None
+
+
 def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = 45.0,
                 failures_dir: str | None = None, scenario: dict | None = None, on_decision=None) -> dict:
     """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
@@ -254,7 +263,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
         elif trigger or t - last_high >= HIGH_PERIOD_S:
             image = world.render(OVERVIEW_CAMERA[domain])
             done = done_from_world(world, reached)
-            d = high.decide(image, turns, intent, done) if method == "oracle" else high.decide(image, turns, state=world.state())
+            d = high.decide(image, turns, intent, done) if method == "oracle" else \
+                high.decide(image, turns, state=world.state(), holding=holding(world))
             lat.append(d.command_s)
             try:
                 ok = acceptable_commands(layout, intent, done)
@@ -280,7 +290,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             command, last_high, trigger = d.command, t, False
         if row >= CHUNK_EVERY:  # guided by the chunk under way while the command stays (LowLevelRunner)
             chunk, _ = low.chunk(world.images(low.cfg.cameras), world.state(), command,
-                                 executed=None if chunk is None else row)
+                                 executed=None if chunk is None else row, holding=holding(world))
             row = 0
         world.step(np.clip(chunk[row], lo, hi))
         row += 1
@@ -293,7 +303,7 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method), **low.execution}
+            "checkpoints": episode_checkpoints(domain, method), **low.execution, **_robot}
 
 
 def _job(args):
@@ -407,6 +417,9 @@ def main(argv=None) -> int:
                          f"(0: never; default {PICK_RETRY_SECONDS:g})")
     ap.add_argument("--first-seed", type=int, default=1000,
                     help="seeds from here (held-out: 1000+; training layouts, to tune on, are 0-299)")
+    ap.add_argument("--no-gripper-feedback", action="store_true",
+                    help="the levels are not told whether the gripper holds an object (a robot without "
+                         "object detection): the put gate reads the head, a pick starts over by time alone")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
@@ -415,7 +428,7 @@ def main(argv=None) -> int:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
         ap.error(str(exc))
-    use_checkpoints(replaced, args.pick_retry)
+    use_checkpoints(replaced, args.pick_retry, not args.no_gripper_feedback)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
@@ -427,7 +440,9 @@ def main(argv=None) -> int:
         # what the low level does beside its policy (rows from before a field lack it: it was off then)
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
         this_low = execution(json.loads(config.read_text()).get("meta", {}), **_low_options)
-        that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0)}
+        this_low = {**this_low, **_robot}
+        that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
+                    "gripper_feedback": r.get("gripper_feedback", False)}
         if r["method"] in args.methods.split(",") and that_low != this_low:
             ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")
@@ -445,7 +460,7 @@ def main(argv=None) -> int:
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints,
-                                             (replaced, args.pick_retry)) as pool, \
+                                             (replaced, args.pick_retry, not args.no_gripper_feedback)) as pool, \
             open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")

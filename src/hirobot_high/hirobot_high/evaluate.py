@@ -29,7 +29,7 @@ from hirobot_sim.scene import DOMAINS, sample_layout
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
 from .data import MARGIN_STEPS, build_examples, domain_skills, frame_state, planned_segments
-from .intent import acceptable_commands
+from .intent import acceptable_commands, held_object
 from .pgen import Generator
 
 HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "handwritten_interactions.jsonl"
@@ -91,14 +91,22 @@ def _tally(rows: list) -> dict:
             "follow_up": follow_up, "follow_up_n": follow_up_n, "answered_earlier": since, "answered_earlier_n": since_n}
 
 
-def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int = 7) -> dict:
+def gripper_reading(layout, done: list, gripper_feedback: bool) -> bool | None:
+    """What the gripper's object detection says at a demo moment with ``done`` carried out (the demo's
+    frames near a grasp or a release are not used, data.MARGIN_STEPS); None without it."""
+    return held_object(layout, done) is not None if gripper_feedback else None
+
+
+def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int = 7, gripper_feedback: bool = True) -> dict:
     ds = DemoDataset(demos, domain=domain)
     rows = []
     for i in range(min(episodes, len(ds))):
         ep = ds.episode(i)
+        layout = sample_layout(domain, ep.seed)
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
-            d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame))
+            d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame),
+                              holding=gripper_reading(layout, ex.done, gripper_feedback))
             rows.append({"scenario": ex.scenario, "follows": ex.follows, "since": ex.since,
                          "correct": d.command in ex.acceptable, "said": ex.turns[-1][1],
                          "command": d.command, "expected": ex.acceptable, "utterance": d.utterance,
@@ -106,7 +114,7 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
     return {**_tally(rows), "replies": reply_scores(rows), "failures": [r for r in rows if not r["correct"]][:20]}
 
 
-def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
+def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN, gripper_feedback: bool = True) -> dict:
     ds = DemoDataset(demos, domain=domain)
     by_seed = {int(p.name.rsplit("_", 1)[1]): i for i, p in enumerate(ds.paths)}
     rows = []
@@ -126,15 +134,17 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN) -> dict:
         start, now = frame_in(ep, segs[0]), frame_in(ep, segs[k])
         # the prompt is answered at the start; k commands later the node reruns with them in its history
         turns = [["user", item["said"][0]]]
-        d = policy.decide(frames[start], turns, state=frame_state(ep, start))
+        d = policy.decide(frames[start], turns, state=frame_state(ep, start),
+                          holding=gripper_reading(layout, [], gripper_feedback))
+        holding = gripper_reading(layout, done, gripper_feedback)
         if d.utterance:
             turns.append(["robot", d.utterance])
         turns += [["command", c] for c in done]
         if done and len(item["said"]) == 1:
-            d = policy.decide(frames[now], turns, state=frame_state(ep, now))
+            d = policy.decide(frames[now], turns, state=frame_state(ep, now), holding=holding)
         for words in item["said"][1:]:
             turns.append(["user", words])
-            d = policy.decide(frames[now], turns, state=frame_state(ep, now))
+            d = policy.decide(frames[now], turns, state=frame_state(ep, now), holding=holding)
             if d.utterance:
                 turns.append(["robot", d.utterance])
             turns.append(["command", d.command])
@@ -184,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--affordance-threshold", type=float, default=0.5)
     ap.add_argument("--free-utterances", action="store_true",
                     help="ablation: decode the utterance as free text, not inside p_gen's replies")
+    ap.add_argument("--no-gripper-feedback", action="store_true",
+                    help="decide without the gripper's object detection (the put gate reads the head)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
@@ -191,8 +203,9 @@ def main(argv=None) -> int:
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
                              constrain_utterances=not args.free_utterances)
-        report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes),
-                          "handwritten": evaluate_handwritten(policy, args.demos, domain)}
+        grip = not args.no_gripper_feedback
+        report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes, gripper_feedback=grip),
+                          "handwritten": evaluate_handwritten(policy, args.demos, domain, gripper_feedback=grip)}
         for name, r in report[domain].items():
             print(f"{domain:14s} {name:12s} IA {r['ia']:.3f} (n={r['n']})  {r['per_scenario']}  "
                   f"follow-ups {r['follow_up']} (n={r['follow_up_n']})  "

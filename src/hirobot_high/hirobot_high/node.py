@@ -26,7 +26,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
 from hirobot_common import topics
-from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
+from hirobot_common.ros_util import Throttle, gripper_holding, safe_subscription, spin_node
 from hirobot_common.text import UserTextError, clean_user_text
 from hirobot_msgs.msg import Command, Utterance
 
@@ -72,7 +72,7 @@ class HighLevelNode(Node):
         self.max_image_age = float(p("max_image_age").value)
         self.camera = OVERVIEW_CAMERA[self.domain]
         self.image: tuple[float, object, np.ndarray] | None = None   # (received, stamp, rgb)
-        self.joints: tuple[float, np.ndarray] | None = None          # (received, positions)
+        self.joints: tuple[float, np.ndarray, bool | None] | None = None  # (received, positions, gripper holds)
         self.turns: list[list[str]] = []
         self.pending: tuple[int, str] | None = None                   # the trigger not yet acted on
         self.seq = 0
@@ -111,7 +111,7 @@ class HighLevelNode(Node):
                 self.get_logger().warning("ignored a joint state with NaN/inf positions: deciding without the state")
             self.joints = None
             return
-        self.joints = (time.monotonic(), position)
+        self.joints = (time.monotonic(), position, gripper_holding(msg.name, msg.effort))
 
     def on_user(self, msg: String, trigger: int) -> None:
         try:
@@ -156,7 +156,8 @@ class HighLevelNode(Node):
             return
         _, stamp, image = self.image
         joints = self.joints
-        state = joints[1] if joints is not None and time.monotonic() - joints[0] <= self.max_image_age else None
+        fresh = joints is not None and time.monotonic() - joints[0] <= self.max_image_age
+        state, holding = (joints[1], joints[2]) if fresh else (None, None)
 
         def publish(skill: str) -> None:  # as soon as the command is decoded: the utterance can wait
             self.seq += 1
@@ -164,7 +165,7 @@ class HighLevelNode(Node):
             cmd.stamp = stamp
             self.command_pub.publish(cmd)
 
-        decision = self.policy.decide(image, turns, on_command=publish, state=state)
+        decision = self.policy.decide(image, turns, on_command=publish, state=state, holding=holding)
         # the robot answers user words once; a periodic rerun only updates the command (the model may
         # still emit an answer there, e.g. "Ok, continuing." again: it is not said twice)
         if trigger == Command.TRIGGER_PERIODIC:

@@ -79,24 +79,29 @@ def put_object(label: str) -> str | None:
 
 
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
-                      threshold: float = 0.5, gate_puts: bool = False) -> list[str]:
+                      threshold: float = 0.5, gate_puts: bool = False, holding: bool | None = None) -> list[str]:
     """The skills allowed by the grounding head's ``scene`` (K,) probabilities (still to pick) and the
     commands ``issued`` so far (oldest first): picks of objects the head sees, puts of the object the
     latest pick was for, every other skill, and the latest command itself whatever the head says (its
-    own pick hides the object). ``gate_puts``: a put only once the head no longer sees the picked
-    object lying there, even when the put is under way: a grasp that missed leaves the object on the
-    table, and the pick is tried again instead of carrying nothing to the bin."""
+    own pick hides the object). ``gate_puts``: a put only once the grasp holds, even when the put is
+    under way: a grasp that missed leaves the object on the table, and the pick is tried again instead
+    of carrying nothing to the bin. Whether it holds is the gripper's ``holding`` (its object
+    detection), and no pick while it does (the hand is full); not known (None), it is the head no
+    longer seeing the picked object lying there, which lags the grasp by seconds."""
     mine = [i for i, label in enumerate(scene_labels) if label in skills]  # other domains' entries are untrained
     available = {scene_labels[i] for i in mine if scene[i] > threshold}
     picked = next((c for c in reversed(issued) if c.startswith("pick up ")), None)
+    gripper = gate_puts and holding is not None
     out = []
     for label in skills:
         if label in scene_labels:
             ok = label in available
+            if gripper and holding:
+                continue  # even the pick under way: it holds
         elif put_object(label) is not None:
             ok = picked is not None and picked.endswith(" " + put_object(label))
-            if gate_puts and ok and picked in available:
-                continue  # even when under way: the object still lies there
+            if gate_puts and ok and (not holding if gripper else picked in available):
+                continue  # even when under way: the grasp missed, or the object fell
         else:
             ok = True
         if ok or (issued and label == issued[-1]):
@@ -139,16 +144,17 @@ class HighLevelRunner:
         from .data import encoder
         self.tokenizer = encoder().tokenizer
 
-    def decide(self, image, turns: list, on_command=None, state=None) -> Decision:
+    def decide(self, image, turns: list, on_command=None, state=None, holding: bool | None = None) -> Decision:
         """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
         ``state``: the robot's joint state (World.state layout), used when the model takes it
-        (HiVLMConfig.state_dim; None or not finite: decided without it).
+        (HiVLMConfig.state_dim; None or not finite: decided without it); ``holding``: whether the
+        gripper holds an object (its object detection, for the put gate; None: not known).
         ``on_command(label)`` is called as soon as the command is decoded (before the utterance, unless
         the model says it first: HiVLMConfig.utterance_first)."""
         t0 = time.perf_counter()
         cache, mask, scene = self.prefill(image, turns, state)
         t_prefill = time.perf_counter() - t0
-        trie = self._afforded_trie(scene[0], turns) if self.affordances else self.trie
+        trie = self._afforded_trie(scene[0], turns, holding) if self.affordances else self.trie
         sep = self.index[SEP]
         dec = {"token": torch.tensor([self.index[CLS]]), "pos": 0, "cache": cache, "mask": mask}
 
@@ -234,10 +240,10 @@ class HighLevelRunner:
             batch["state"] = joints[None]
         return self.model.prefill(batch, with_scene=True)
 
-    def _afforded_trie(self, scene: torch.Tensor, turns: list) -> PhraseTrie:
+    def _afforded_trie(self, scene: torch.Tensor, turns: list, holding: bool | None = None) -> PhraseTrie:
         issued = [text for who, text in turns if who == "command"]
         labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold,
-                                         self.gate_puts))
+                                         self.gate_puts, holding))
         if labels not in self._tries:
             if len(self._tries) > 256:
                 self._tries.clear()

@@ -23,7 +23,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 
 from hirobot_common import topics
-from hirobot_common.ros_util import Throttle, safe_subscription, spin_node
+from hirobot_common.ros_util import Throttle, gripper_holding, safe_subscription, spin_node
 from hirobot_msgs.msg import ActionChunk, Command
 
 from .policy import FRESH_COMMANDS, GUIDE_TIME, PICK_RETRY_SECONDS, LowLevelRunner
@@ -53,7 +53,7 @@ class LowLevelNode(Node):
                                      pick_retry_s=float(p("pick_retry_s").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
-        self.state: tuple | None = None
+        self.state: tuple | None = None  # (stamp, positions, whether the gripper holds something or None)
         self.command: Command | None = None
         self.last_stamp: float | None = None  # joint-state time of the latest chunk: its row 0
         self.latencies: list[float] = []
@@ -80,7 +80,7 @@ class LowLevelNode(Node):
         self.images[cam] = (time.monotonic(), img[..., ::-1] if msg.encoding == "bgr8" else img)
 
     def on_state(self, msg: JointState) -> None:
-        self.state = (msg.header.stamp, np.asarray(msg.position, np.float32))
+        self.state = (msg.header.stamp, np.asarray(msg.position, np.float32), gripper_holding(msg.name, msg.effort))
 
     def on_command(self, msg: Command) -> None:
         changed = self.command is None or msg.skill != self.command.skill
@@ -96,14 +96,14 @@ class LowLevelNode(Node):
         if stale:
             self.warn("cam", f"no recent image from {', '.join(stale)}: no chunk")
             return
-        stamp, state = self.state
+        stamp, state, holding = self.state
         t = stamp.sec + stamp.nanosec * 1e-9
         # the rows of the latest chunk the robot has played since: the new chunk continues from there
         executed = None if self.last_stamp is None or t < self.last_stamp else round((t - self.last_stamp) / CONTROL_PERIOD)
         retries = self.runner.retries
         try:
             actions, seconds = self.runner.chunk({c: self.images[c][1] for c in self.runner.cfg.cameras}, state,
-                                                 self.command.skill, executed=executed)
+                                                 self.command.skill, executed=executed, holding=holding)
         except (ValueError, KeyError) as exc:
             self.warn("input", f"no chunk: {exc}")
             return

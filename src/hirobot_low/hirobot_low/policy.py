@@ -80,10 +80,12 @@ class LowLevelRunner:
         return self._text[command]
 
     def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None,
-              executed: int | None = None) -> tuple[np.ndarray, float]:
+              executed: int | None = None, holding: bool | None = None) -> tuple[np.ndarray, float]:
         """(H, action_dim) actions and the inference time in seconds. ``executed``: rows of the latest
         chunk the robot has run since it was made; given, under the same command, the new chunk is
-        guided by that chunk's rest. Raises ValueError for bad input."""
+        guided by that chunk's rest. ``holding``: whether the gripper holds an object (its object
+        detection; None: not known); a pick that holds is not started over, whatever the time.
+        Raises ValueError for bad input."""
         state = np.asarray(state, dtype=np.float32)[: self.cfg.state_dim]
         if state.shape != (self.cfg.state_dim,):
             raise ValueError(f"joint state has {state.size} values, the policy needs {self.cfg.state_dim}")
@@ -95,7 +97,10 @@ class LowLevelRunner:
             if not new_command and self._move is None:
                 self._acted += executed
             retry_s = self.execution["pick_retry_s"]
-            retry = retry_s > 0 and command.startswith(READY_COMMANDS) and self._acted >= retry_s * CONTROL_HZ
+            # the high level may be slow to ask for the put: a grasp that holds is not a miss (started
+            # over, the move's open grippers dropped it: closed loop, README)
+            retry = retry_s > 0 and not holding and command.startswith(READY_COMMANDS) \
+                and self._acted >= retry_s * CONTROL_HZ
             if new_command or retry:
                 self._acted = 0
             if retry:

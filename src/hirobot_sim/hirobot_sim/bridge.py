@@ -2,7 +2,9 @@
 
 Publishes
   /hirobot/camera/<cam>/image_raw  sensor_msgs/Image rgb8 224x224  (camera_rate, default 10 Hz, best effort)
-  /hirobot/joint_states            sensor_msgs/JointState           (50 Hz; positions in the action layout)
+  /hirobot/joint_states            sensor_msgs/JointState           (50 Hz; positions in the action layout;
+                                   effort: each gripper's grip, 1 while it holds an object, as a
+                                   real gripper's object detection reports it; other joints 0)
   /hirobot/episode_status          hirobot_msgs/EpisodeStatus       (status_rate, latched)
 Subscribes
   /hirobot/action_chunk            hirobot_msgs/ActionChunk: executed at 50 Hz, row i due at
@@ -119,7 +121,8 @@ class RobotBridge(Node):
         now = self.get_clock().now().nanoseconds * 1e-9
         action, _ = self.executor_.action_at(now)
         self.world.step(action if action is not None else self.world.hold_action())
-        js = JointState(name=self.world.joint_names(), position=self.world.state().astype(float).tolist())
+        js = JointState(name=self.world.joint_names(), position=self.world.state().astype(float).tolist(),
+                        effort=self.world.joint_efforts().astype(float).tolist())
         js.header.stamp = self.get_clock().now().to_msg()
         self.joint_pub.publish(js)
 

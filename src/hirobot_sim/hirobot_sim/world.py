@@ -66,6 +66,22 @@ class World:
         self.time = 0.0
         self.initial_positions = {o.id: self.position(o.id).copy() for o in self.layout.objects}
 
+    def grasping(self) -> np.ndarray:
+        """(arms,) 1.0 where the gripper holds an object, else 0.0: a real gripper's object detection
+        (closed, and stopped by something). The sim's fingers pass through objects, so their position
+        alone cannot tell a grasp that holds from one that missed."""
+        return np.array([h is not None for h in self.held], np.float32)
+
+    def joint_efforts(self) -> np.ndarray:
+        """Efforts in ``joint_names``' order, as a driver reports them: each gripper's grip (1 while it
+        holds an object, ``grasping``), 0 for the other joints (position-controlled; not modelled)."""
+        efforts = []
+        for k in range(len(self.arms)):
+            efforts += [0.0] * ARM_JOINTS + [float(self.held[k] is not None)]
+        if self.layout.mobile:
+            efforts += [0.0] * 3
+        return np.array(efforts, np.float32)
+
     def joint_names(self) -> list[str]:
         names = []
         for p in self.arms:

@@ -95,37 +95,6 @@ def test_training_histories_hold_missed_picks_and_the_labels_follow_the_state(de
     assert not any(missed(ex) for ex in build_examples([ep], Generator(seed=2), evaluation=True, seed=2, per_segment=4))
 
 
-def test_a_command_the_words_rule_out_is_in_some_training_histories_and_never_the_label(demos):
-    """The node's history holds the command under way when words rule it out ("don't touch the cup"
-    while its pick goes on), and the VLM's own slips after them: some training conversations hold the
-    demo's ongoing pick or put, issued but not done and not acceptable, last or just before the words
-    still to be answered; the label is the oracle's. Evaluation's conversations are as before."""
-    from hirobot_high.data import build_examples
-    from hirobot_high.intent import acceptable_commands
-    from hirobot_high.pgen import Generator
-    from hirobot_sim.episodes import DemoDataset
-    from hirobot_sim.scene import sample_layout
-
-    ep = DemoDataset(demos).episode(0)
-    layout = sample_layout(ep.domain, ep.seed)
-
-    def ruled_out(ex):  # the skill command issued last (or last before the words to answer) that the oracle rules out
-        turns = ex.turns[:-1] if ex.response != "none" and ex.turns[-1][0] == "user" else ex.turns
-        last = turns[-1] if turns and turns[-1][0] == "command" else None
-        return last is not None and last[1].startswith(("pick up", "put ")) and last[1] not in ex.acceptable \
-            and last[1] not in ex.done
-
-    def count(evaluation):
-        examples = build_examples([ep], Generator(seed=3), evaluation=evaluation, seed=3, per_segment=20)
-        for ex in examples:
-            assert ex.command in ex.acceptable == acceptable_commands(layout, ex.intent, ex.done)
-        return sum(map(ruled_out, examples)), len(examples)
-
-    (train, n_train), (held, n_held) = count(False), count(True)
-    assert train >= 10 and train > 0.02 * n_train, (train, n_train)
-    assert held < train / 3, (held, train)  # the held-out set only has missed picks' (failed_attempt is training's too)
-
-
 def test_a_skill_is_done_from_the_step_the_scorer_counts_it_in_every_domain():
     """The demos label a skill until its motion ends (the lift, the back-off, the last centimetres of
     a drive); the closed loop's state reader counts it done at the grasp, the release, the arrival.

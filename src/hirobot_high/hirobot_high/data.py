@@ -207,21 +207,6 @@ def moments(ep: Episode, rng: random.Random, per_segment: int = 2):
                 yield f, list(done), seg["label"]
 
 
-# How often a training conversation whose words rule out the command under way ("don't touch the cup"
-# while its pick goes on) still holds that command in its history; the label stays the oracle's. Without
-# it, a pick in the history was only ever kept on: in the closed loop, a pick the VLM had started of what
-# the user had just excluded scored -0.5 with the words and -0.5 without, and was kept to the end (README).
-RULED_OUT_SHARE = 0.5
-
-
-def with_ruled_out(ex: Example, ongoing: str) -> list:
-    """``ex``'s turns with ``ongoing``, a command its words rule out, issued: before the words still to be
-    answered (they came while it was under way), else last (the high level's own slip after them)."""
-    if ex.response != "none" and ex.turns and ex.turns[-1][0] == "user":
-        return ex.turns[:-1] + [["command", ongoing]] + ex.turns[-1:]
-    return ex.turns + [["command", ongoing]]
-
-
 def build_examples(episodes, generator: Generator, evaluation: bool = False, per_segment: int = 2,
                    seed: int = 0, synthetic: bool = True) -> list[Example]:
     """Conversations at demo moments. ``synthetic=False``: the ablation without p_gen, where the only
@@ -248,8 +233,6 @@ def build_examples(episodes, generator: Generator, evaluation: bool = False, per
                 if ex.response == "none" and ongoing in ex.acceptable and rng.random() < 0.5:
                     ex.turns = ex.turns + [["command", ongoing]]
                     ex.command = ongoing
-                elif not evaluation and ongoing and ongoing not in ex.acceptable and rng.random() < RULED_OUT_SHARE:
-                    ex.turns = with_ruled_out(ex, ongoing)
                 out.append(ex)
     return out
 

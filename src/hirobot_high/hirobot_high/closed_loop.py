@@ -3,7 +3,8 @@
 For each domain, method and held-out seed (1000+), a scenario's prompt starts the episode and its
 interjections arrive at set times (negative tasks, additions, stop, pause/continue). The loop runs
 the system as the ROS graph does, in simulated time: the high level every 1 s and at once on user
-words, the low level a chunk every 0.1 s, the robot at 50 Hz. Scored:
+words, the low level a chunk every 0.1 s, the robot at 50 Hz; both levels are told whether the gripper
+holds an object, as the bridge's joint efforts tell the nodes (--no-gripper-feedback: not). Scored:
   IA  every high-level prediction: is its command consistent with the words so far and the state?
       (intent.acceptable_commands, on the state read from the simulator)
   TP  the scorer's task progress on the task the words asked for (before any "that's all": stopping
@@ -18,7 +19,8 @@ without p_gen). Results append to a JSONL file
   hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl
   hirobot eval --methods hi_robot --checkpoint high=runs/high_candidate --out runs/candidate/results.jsonl
 
-Each row records the checkpoints it ran on; resuming a results file on other ones is refused.
+Each row records the checkpoints it ran on and how the robot ran (the low level's ready pose and
+pick retry, the gripper feedback); resuming a results file on others is refused.
 """
 
 from __future__ import annotations

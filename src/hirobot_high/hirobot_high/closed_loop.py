@@ -439,10 +439,10 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and r.get("checkpoints", this_run) != this_run:
             ap.error(f"{out} holds {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
                      "give this run another --out")
-        # what the low level does beside its policy (rows from before a field lack it: it was off then)
+        # what the low level does beside its policy, and whether both levels read the gripper (rows from
+        # before a field lack it: it was off then)
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
-        this_low = execution(json.loads(config.read_text()).get("meta", {}), **_low_options)
-        this_low = {**this_low, **_robot}
+        this_low = {**execution(json.loads(config.read_text()).get("meta", {}), **_low_options), **_robot}
         that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
                     "gripper_feedback": r.get("gripper_feedback", False)}
         if r["method"] in args.methods.split(",") and that_low != this_low:

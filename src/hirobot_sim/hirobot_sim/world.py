@@ -76,8 +76,8 @@ class World:
         """Efforts in ``joint_names``' order, as a driver reports them: each gripper's grip (1 while it
         holds an object, ``grasping``), 0 for the other joints (position-controlled; not modelled)."""
         efforts = []
-        for k in range(len(self.arms)):
-            efforts += [0.0] * ARM_JOINTS + [float(self.held[k] is not None)]
+        for grip in self.grasping():
+            efforts += [0.0] * ARM_JOINTS + [float(grip)]
         if self.layout.mobile:
             efforts += [0.0] * 3
         return np.array(efforts, np.float32)

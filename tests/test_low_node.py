@@ -290,27 +290,3 @@ def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
     assert evaluate.main(common + ["--out", str(broken)]) == 2
     assert "is not a low-level evaluation result" in capsys.readouterr().err
     assert broken.read_text() == '{"episodes": ['
-
-
-def test_shuffled_order_keeps_pairs_and_bread_in_place():
-    from hirobot_low.evaluate import shuffled
-    from hirobot_sim.expert import plan
-    from hirobot_sim.scene import sample_layout
-    from hirobot_sim.tasks import make_task
-
-    layout = sample_layout("sandwich", 1000)
-    steps = plan(layout, make_task(layout, "everything"))
-    orders = {tuple(s[0] for s in shuffled(steps, np.random.default_rng(seed))) for seed in range(20)}
-    assert len(orders) > 1  # the fillings do move
-    for order in orders:
-        assert sorted(order) == sorted(s[0] for s in steps)
-        assert order[0] == "pick up one slice of bread" and order[-3] == "pick up one slice of bread"
-        assert order[-1] == "go back to home position"
-        for i, label in enumerate(order):  # each put right after its pick
-            if label.startswith("put"):
-                assert order[i - 1].startswith("pick up")
-    bussing = sample_layout("table_bussing", 1001)
-    steps = plan(bussing, make_task(bussing, "bus_all"))
-    picks = [s[2] for s in shuffled(steps, np.random.default_rng(3)) if s[1] == "pick"]
-    assert sorted(picks) == sorted(s[2] for s in steps if s[1] == "pick")
-    assert picks != [s[2] for s in steps if s[1] == "pick"]

@@ -123,6 +123,41 @@ def test_expert_completes_a_task(domain):
     assert all(0.3 <= d <= 8.0 for d in durations), durations
 
 
+def test_shuffled_order_keeps_pairs_and_bread_in_place():
+    from hirobot_sim.expert import plan, shuffled_plan as shuffled
+
+    layout = sample_layout("sandwich", 1000)
+    steps = plan(layout, make_task(layout, "everything"))
+    orders = {tuple(s[0] for s in shuffled(steps, np.random.default_rng(seed))) for seed in range(20)}
+    assert len(orders) > 1  # the fillings do move
+    for order in orders:
+        assert sorted(order) == sorted(s[0] for s in steps)
+        assert order[0] == "pick up one slice of bread" and order[-3] == "pick up one slice of bread"
+        assert order[-1] == "go back to home position"
+        for i, label in enumerate(order):  # each put right after its pick
+            if label.startswith("put"):
+                assert order[i - 1].startswith("pick up")
+    bussing = sample_layout("table_bussing", 1001)
+    steps = plan(bussing, make_task(bussing, "bus_all"))
+    picks = [s[2] for s in shuffled(steps, np.random.default_rng(3)) if s[1] == "pick"]
+    assert sorted(picks) == sorted(s[2] for s in steps if s[1] == "pick")
+    assert picks != [s[2] for s in steps if s[1] == "pick"]
+
+
+def test_expert_takes_the_objects_in_a_random_order_when_asked():
+    """Demos in the plan's order always take the farthest object first; shuffled ones fill in the
+    states a high level that asks for another object leads to."""
+    from hirobot_sim.expert import plan, run_task
+
+    world = World("table_bussing", 1001, render=False)
+    spec = make_task(world.layout, "bus_all")
+    expert = run_task(world, spec, rng=np.random.default_rng(1), order_rng=np.random.default_rng(3))
+    assert score_world(spec, world).success
+    picks = [s.label for s in expert.segments if s.label.startswith("pick up")]
+    planned = [s[0] for s in plan(world.layout, spec) if s[1] == "pick"]
+    assert sorted(dict.fromkeys(picks)) == sorted(planned) and list(dict.fromkeys(picks)) != planned
+
+
 def test_expert_never_does_a_demo_with_the_wrist_rolled_over(monkeypatch):
     """Table bussing seed 369: solved from home, the first hover put the wrist roll at its -3.1 limit
     and the whole demo was done that way (its actions hundreds of the roll's standard deviations off

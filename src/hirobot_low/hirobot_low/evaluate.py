@@ -28,7 +28,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import HOME_STEP, base_at, plan
+from hirobot_sim.expert import HOME_STEP, base_at, plan, shuffled_plan
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -76,31 +76,6 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     return False
 
 
-def shuffled(steps: list, rng: np.random.Generator) -> list:
-    """The plan with each run of independent (pick, place) pairs in a random order; bread and the basket
-    keep their places (a sandwich starts and ends with bread, the basket follows the shopping)."""
-    out, run = [], []
-
-    def flush():
-        for i in rng.permutation(len(run)):
-            out.extend(run[i])
-        run.clear()
-
-    i = 0
-    while i < len(steps):
-        step = steps[i]
-        if step[1] == "pick" and i + 1 < len(steps) and steps[i + 1][1] == "place" and step[2] != "basket" \
-                and "bread" not in step[0]:
-            run.append([step, steps[i + 1]])
-            i += 2
-            continue
-        flush()
-        out.append(step)
-        i += 1
-    flush()
-    return out
-
-
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
                 time_scale: float = 1.0, shuffle_order: bool = False, home_between_attempts: bool = False,
                 home_before_picks: bool = False) -> dict:
@@ -116,7 +91,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
     spec = make_task(world.layout, task)
     steps = plan(world.layout, spec)
     if shuffle_order:
-        steps = shuffled(steps, np.random.default_rng(seed))
+        steps = shuffled_plan(steps, np.random.default_rng(seed))
     skills = []
     failed_pick = None
     for step in steps:

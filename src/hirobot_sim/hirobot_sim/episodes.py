@@ -37,8 +37,10 @@ def episode_name(domain: str, seed: int) -> str:
 
 
 def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str | None = None,
-                   compression: str = "zstd", primitive_prob: float = 0.15, prelude=None) -> dict:
+                   compression: str = "zstd", primitive_prob: float = 0.15, prelude=None,
+                   shuffle_order: bool = False) -> dict:
     """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary.
+    ``shuffle_order``: the objects in a random order (seeded by ``seed``), not the plan's farthest first.
 
     ``prelude(world, spec) -> (plan step, cutting-board stack, note)`` runs first, unrecorded (e.g. a
     policy acting for a while, for DAgger-style recovery demos); the expert records from the state it
@@ -107,8 +109,10 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
         state["step"] += 1
 
     try:
+        # its own stream, so the expert's motions draw the same numbers as in the plan's order
+        order_rng = np.random.default_rng([seed, 1]) if shuffle_order else None
         expert = run_task(world, spec, rng=np.random.default_rng(seed), on_step=on_step, primitive_prob=primitive_prob,
-                          start=start, stack=stack)
+                          start=start, stack=stack, order_rng=order_rng)
         result = score_world(spec, world)
         segments = [{"label": s.label, "start": s.start, "end": s.end} for s in expert.segments]
         summary = {"domain": domain, "seed": seed, "task": task, "success": result.success,
@@ -119,6 +123,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
                                    "progress": f"{result.progress:.4f}", "steps": str(expert.steps)})
         if note:
             writer.custom_data["prelude"] = note
+        if shuffle_order:
+            writer.custom_data["shuffle_order"] = "true"
     finally:
         writer.close()
         world.close()

@@ -346,6 +346,32 @@ def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
     return steps
 
 
+def shuffled_plan(steps: list, rng: np.random.Generator) -> list:
+    """``plan``'s steps with each run of independent (pick, place) pairs in a random order; bread and the
+    basket keep their places (a sandwich starts and ends with bread, the basket follows the shopping).
+    Demos in the plan's order always take the farthest object first, while a high level may ask for any."""
+    out, run = [], []
+
+    def flush():
+        for i in rng.permutation(len(run)):
+            out.extend(run[i])
+        run.clear()
+
+    i = 0
+    while i < len(steps):
+        step = steps[i]
+        if step[1] == "pick" and i + 1 < len(steps) and steps[i + 1][1] == "place" and step[2] != "basket" \
+                and "bread" not in step[0]:
+            run.append([step, steps[i + 1]])
+            i += 2
+            continue
+        flush()
+        out.append(step)
+        i += 1
+    flush()
+    return out
+
+
 def place_target(world: World, obj_id: str, dest: str, stack: list) -> tuple[np.ndarray, float]:
     """Where to release an object over its destination, and from what height above it."""
     c = world.layout.container(dest)
@@ -390,13 +416,16 @@ def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
 
 
 def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15,
-             start: int = 0, stop: int | None = None, stack: list | None = None) -> Expert:
+             start: int = 0, stop: int | None = None, stack: list | None = None, order_rng=None) -> Expert:
     """Run the oracle plan's steps ``start``..``stop`` (default: to the end) from whatever state the
     world is in, retrying a failed grasp once. ``stack``: what is on the cutting board (updated).
-    Returns the expert."""
+    ``order_rng``: the plan in a random order of its objects (``shuffled_plan``). Returns the expert."""
     expert = Expert(world, rng, on_step, primitive_prob)
     stack = [] if stack is None else stack
-    for step in plan(world.layout, spec)[start:stop]:
+    steps = plan(world.layout, spec)
+    if order_rng is not None:
+        steps = shuffled_plan(steps, order_rng)
+    for step in steps[start:stop]:
         if not run_step(expert, step, spec, stack) and step[1] == "pick":
             run_step(expert, step, spec, stack)
     return expert

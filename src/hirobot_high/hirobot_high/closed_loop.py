@@ -55,8 +55,9 @@ ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolv
 HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"}  # method -> name in checkpoints/
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
-_low_options: dict = {}          # --pick-retry, set in every worker (use_checkpoints)
-_robot = {"gripper_feedback": True}  # --no-gripper-feedback, set in every worker (use_checkpoints)
+# how the robot runs: --pick-retry (None: the low level's default) and --no-gripper-feedback, set in
+# every worker (use_checkpoints)
+_robot = {"pick_retry_s": None, "gripper_feedback": True}
 
 
 def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, gripper_feedback: bool = True) -> None:
@@ -66,10 +67,7 @@ def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None,
     efforts tell the nodes."""
     _replaced.clear()
     _replaced.update(replaced)
-    _low_options.clear()
-    _robot["gripper_feedback"] = gripper_feedback
-    if pick_retry_s is not None:
-        _low_options["pick_retry_s"] = pick_retry_s
+    _robot.update(pick_retry_s=pick_retry_s, gripper_feedback=gripper_feedback)
     _high.cache_clear()
     _low.cache_clear()
 
@@ -201,7 +199,12 @@ def _high(method: str, domain: str):
 
 @functools.lru_cache(maxsize=3)
 def _low(domain: str, method: str = ""):
-    return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1, **_low_options)
+    return LowLevelRunner(checkpoint_path(low_checkpoint(domain, method)), threads=1, **_low_options())
+
+
+def _low_options() -> dict:
+    """The LowLevelRunner options the run sets (the pick retry where given)."""
+    return {} if _robot["pick_retry_s"] is None else {"pick_retry_s": _robot["pick_retry_s"]}
 
 
 def task_progress(layout, intent: dict, world) -> tuple[float, int]:
@@ -305,7 +308,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method), **low.execution, **_robot}
+            "checkpoints": episode_checkpoints(domain, method), **low.execution,
+            "gripper_feedback": _robot["gripper_feedback"]}
 
 
 def _job(args):
@@ -442,7 +446,8 @@ def main(argv=None) -> int:
         # what the low level does beside its policy, and whether both levels read the gripper (rows from
         # before a field lack it: it was off then)
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
-        this_low = {**execution(json.loads(config.read_text()).get("meta", {}), **_low_options), **_robot}
+        this_low = {**execution(json.loads(config.read_text()).get("meta", {}), **_low_options()),
+                    "gripper_feedback": _robot["gripper_feedback"]}
         that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
                     "gripper_feedback": r.get("gripper_feedback", False)}
         if r["method"] in args.methods.split(",") and that_low != this_low:

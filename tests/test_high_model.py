@@ -466,3 +466,60 @@ def test_command_loss_weight_weighs_the_command_tokens_in_either_answer_order(ut
         weight += sum(w)
     assert losses[4.0] == pytest.approx(total / weight, rel=1e-5)
     assert losses[4.0] != pytest.approx(losses[1.0], rel=1e-3)
+
+
+def test_whole_label_scores_are_the_same_batched_as_one_at_a_time(tmp_path):
+    """The teacher-forced command log-likelihoods the demo-order choice compares: labels of different
+    lengths in one padded batch score as each does alone, and as the step-by-step decoder's own."""
+    model, cfg = make_model(seed=3)
+    save_checkpoint(model, tmp_path / "ck", "hi_vlm", meta={"skills": {"table_bussing": SKILLS}})
+    runner = HighLevelRunner(tmp_path / "ck", "table_bussing", affordances=False)
+    image = np.random.default_rng(0).integers(0, 255, (48, 48, 3), dtype=np.uint8)
+    cache, mask, _ = runner.prefill(image, [["user", "clean the table"]])
+    together = runner._label_log_likelihoods(SKILLS, cache, mask)
+    for label in SKILLS:
+        alone = runner._label_log_likelihoods([label], cache, mask)[label]
+        assert abs(alone - together[label]) < 1e-4
+    # by hand, for the longest label: the decoder's log-probabilities of its tokens and its [SEP]
+    from hirobot_high.data import token_ids
+    from hirobot_high.modeling_hi_vlm import SEP
+    label = max(SKILLS, key=lambda s: len(token_ids(s)))
+    ids = [runner.index[t] for t in token_ids(label)] + [runner.index[SEP]]
+    token, total, c, m = torch.tensor([runner.index[CLS]]), 0.0, cache, mask
+    with torch.no_grad():
+        for pos, target in enumerate(ids):
+            logits, c, m = model.step(token, pos, c, m)
+            total += float(torch.log_softmax(logits[0], -1)[target])
+            token = torch.tensor([target])
+    assert abs(total - together[label]) < 1e-4
+    assert max(together.values()) < 0.0
+
+
+def test_a_new_pick_goes_to_the_object_the_demos_take_first():
+    """The shipped VLM in rendered held-out layouts: with the demo-order choice, a new pick is the
+    afforded one the grounding head sees lowest in the front image, which is the farthest object (the
+    one every demo takes first) far more often than the VLM's own choice; a pick under way is kept."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_sim.expert import pick_label
+    from hirobot_sim.world import World
+
+    plain = HighLevelRunner("checkpoints/high", "table_bussing", demo_order_margin=0.0)
+    ordered = HighLevelRunner("checkpoints/high", "table_bussing", demo_order_margin=50.0)  # every afforded pick
+    farthest = {"plain": 0, "ordered": 0}
+    for seed in range(1000, 1012):
+        world = World("table_bussing", seed)
+        image, state = world.render("front"), world.state()
+        first = pick_label(world.layout, max(world.layout.objects, key=lambda o: o.pos[0]).id)
+        turns = [["user", "clean up the table"]]
+        for name, runner in (("plain", plain), ("ordered", ordered)):
+            farthest[name] += runner.decide(image, turns, state=state, holding=False).command == first
+        # under way (the last command), the VLM's pick is not moved to another object
+        mine = plain.decide(image, turns, state=state, holding=False).command
+        under_way = turns + [["robot", "Sure, I'll clean up the table."], ["command", mine]]
+        assert ordered.decide(image, under_way, state=state, holding=False).command == \
+            plain.decide(image, under_way, state=state, holding=False).command
+        world.close()
+    assert farthest["ordered"] >= 7 and farthest["ordered"] >= farthest["plain"] + 3, farthest  # measured 8 and 3 of 12
+    with pytest.raises(ValueError, match="no demo order"):
+        HighLevelRunner("checkpoints/high", "sandwich", demo_order_margin=1.0)

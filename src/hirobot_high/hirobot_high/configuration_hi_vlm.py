@@ -7,6 +7,11 @@ from dataclasses import asdict, dataclass, field
 # the camera that shows the whole scene in each domain: the high level looks at it (table bussing's
 # front camera, not its shoulder one, which looks past the arm and loses objects behind it)
 OVERVIEW_CAMERA = {"table_bussing": "front", "sandwich": "base", "grocery": "base"}
+# Where the object the demos take first lies in the overview image: bussing demos take the farthest
+# from the arm first (hirobot_sim.tasks), and the front camera looks back across the table, so the
+# farther, the lower (the grounding head's evidence row against the object's x: correlation 0.89 over
+# 30 layouts). Read by the demo-order choice of a new pick (policy.HighLevelRunner)
+DEMO_ORDER_ROWS = {"table_bussing": "bottom"}
 
 
 @dataclass

@@ -20,7 +20,7 @@ import torch
 
 from hirobot_common.checkpoint import load_checkpoint
 
-from .configuration_hi_vlm import HiVLMConfig
+from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import CLARIFY, replies
@@ -113,11 +113,14 @@ class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
     in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
     well; README: it is what makes the pretrained eyes count). ``constrain_utterances``: say only p_gen's
-    replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy)."""
+    replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy).
+    ``demo_order_margin``: a new pick goes to the object the demos take first among the afforded picks the
+    VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
+    ``demo_order_margins``; 0: off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
-                 utterance_beams: int = 4):
+                 utterance_beams: int = 4, demo_order_margin: float | None = None):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -140,6 +143,11 @@ class HighLevelRunner:
         self.affordance_threshold = affordance_threshold
         # None: the checkpoint's choice (meta put_gate_domains, see affordable_skills)
         self.gate_puts = domain in self.meta.get("put_gate_domains", []) if gate_puts is None else gate_puts
+        # None: the checkpoint's choice (meta demo_order_margins, see _in_demo_order); 0: off
+        self.demo_order_margin = self.meta.get("demo_order_margins", {}).get(domain, 0.0) \
+            if demo_order_margin is None else demo_order_margin
+        if self.demo_order_margin and domain not in DEMO_ORDER_ROWS:
+            raise ValueError(f"no demo order is known for domain {domain!r} (DEMO_ORDER_ROWS)")
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -221,6 +229,10 @@ class HighLevelRunner:
 
         said = decode_utterance() if self.cfg.utterance_first else None
         command, cmd_tokens = decode_in(trie)
+        if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None:
+            issued = [text for who, text in turns if who == "command"]
+            if not issued or command != issued[-1]:  # a new pick: one under way is kept, not re-ranked
+                command = self._in_demo_order(image, command, trie, cache, mask)
         t_cmd = time.perf_counter() - t0
         if on_command is not None:
             on_command(command)
@@ -228,6 +240,44 @@ class HighLevelRunner:
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
         return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
+
+    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask) -> str:
+        """Of the afforded picks the VLM scores (whole label, log-likelihood) within ``demo_order_margin``
+        nats of its own ``command``, the one its demos' order takes first: the low level takes that one
+        far better (README: of the farthest of several objects 0.86, of a nearer one 0.55). Where each
+        object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS)."""
+        picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
+        if len(picks) < 2:
+            return command
+        scores = self._label_log_likelihoods(picks, cache, mask)
+        near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]
+        with torch.no_grad():
+            _, raw = self.model.see(image_tensor(image, self.cfg.image_size))
+            evidence = self.model.scene_head.proj(raw)[0]  # (G*G, K): which image token sees which object
+        grid = self.cfg.image_grid
+        rows = torch.arange(grid * grid, dtype=torch.float32) // grid
+        row = {label: float((evidence[:, self.cfg.scene_labels.index(label)].softmax(0) * rows).sum()) for label in near}
+        first = max if DEMO_ORDER_ROWS[self.domain] == "bottom" else min
+        return first(near, key=row.get)
+
+    def _label_log_likelihoods(self, labels: list[str], cache, mask) -> dict:
+        """{label: log-likelihood of it as the command} for the prefix's ``cache`` / ``mask``, teacher-forced
+        in one batch (shorter labels padded after their [SEP], which ends their sum)."""
+        sep = self.index[SEP]
+        seqs = [[self.index[t] for t in token_ids(label)] + [sep] for label in labels]
+        n, longest = len(seqs), max(len(q) for q in seqs)
+        targets = torch.tensor([q + [sep] * (longest - len(q)) for q in seqs])
+        alive = torch.tensor([[j < len(q) for j in range(longest)] for q in seqs])
+        cache = [(k.expand(n, *k.shape[1:]), v.expand(n, *v.shape[1:])) for k, v in cache]
+        mask = mask.expand(n, -1)
+        token, total = torch.full((n,), self.index[CLS]), torch.zeros(n)
+        with torch.no_grad():
+            for j in range(longest):
+                logits, cache, mask = self.model.step(token, j, cache, mask)
+                logp = torch.log_softmax(logits, -1).gather(1, targets[:, j:j + 1])[:, 0]
+                total += torch.where(alive[:, j], logp, torch.zeros(n))
+                token = targets[:, j]
+        return dict(zip(labels, total.tolist()))
 
     def prefill(self, image, turns: list, state=None):
         """The prefix of one decision (decide's arguments) run once: (KV cache, mask (1, P), scene (1, K))."""

@@ -22,7 +22,7 @@ from hirobot_common.checkpoint import save_checkpoint, warm_start
 from hirobot_common.training import distributed_setup, train
 from hirobot_sim.scene import DOMAINS
 
-from .configuration_hi_vlm import HiVLMConfig
+from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
 from .data import (Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, oversample,
                    precompute_text_features, scene_labels)
 from .modeling_hi_vlm import HiVLM
@@ -55,6 +55,10 @@ def main(argv=None) -> int:
     ap.add_argument("--put-gate-domains", default="",
                     help="domains where a put is allowed only once the head no longer sees the picked object "
                          "lying there (policy.affordable_skills; comma-separated; default: none)")
+    ap.add_argument("--demo-order-margin", type=float, default=0.0,
+                    help="in the domains whose demos' object order is known (policy.DEMO_ORDER_ROWS), a new pick "
+                         "goes to the object the demos take first among those the VLM scores within this many nats "
+                         "of its own choice (0: off)")
     ap.add_argument("--oversample", default="",
                     help="SCENARIO=K,...: each conversation of these scenario types K times (a weak scenario's weight)")
     ap.add_argument("--rollouts", nargs="*", default=[],
@@ -143,6 +147,8 @@ def main(argv=None) -> int:
         save_checkpoint(ema, args.out, "hi_vlm", meta={"step": step, "episodes": n_episodes, "skills": skills,
                                                        "affordance_domains": affordance_domains,
                                                        "put_gate_domains": [d for d in args.put_gate_domains.split(",") if d],
+                                                       "demo_order_margins": {d: args.demo_order_margin for d in domains
+                                                                              if args.demo_order_margin and d in DEMO_ORDER_ROWS},
                                                        "synthetic": not args.no_synthetic, "examples": len(examples),
                                                        "rollout_decisions": n_rollout})
 

@@ -31,6 +31,7 @@ high_level:
     affordance_threshold: 0.5 # how sure the head must be that an object is there to allow its pick
     constrain_utterances: true # say only sentences p_gen taught it (false: free text, which garbles names)
     utterance_beams: 4        # beam width of the search for the likeliest of those sentences
+    demo_order_margin: -1.0   # a new pick: the object the demos take first, of those the VLM scores within this many nats of its own; -1: the checkpoint's (1 in bussing), 0: off
 
 text_to_speech:
   ros__parameters:

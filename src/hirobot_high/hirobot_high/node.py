@@ -47,6 +47,9 @@ class HighLevelNode(Node):
         self.declare_parameter("affordance_threshold", 0.5)  # how sure the head must be that an object is there
         self.declare_parameter("constrain_utterances", True)  # say only p_gen's replies (False: free text)
         self.declare_parameter("utterance_beams", 4)  # beam width of that search for the likeliest reply
+        # a new pick goes to the object the demos take first among those the VLM scores within this many
+        # nats of its own; negative: the checkpoint's choice (meta demo_order_margins), 0: off
+        self.declare_parameter("demo_order_margin", -1.0)
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -65,7 +68,9 @@ class HighLevelNode(Node):
                                           affordances=bool(p("affordances").value),
                                           affordance_threshold=float(p("affordance_threshold").value),
                                           constrain_utterances=bool(p("constrain_utterances").value),
-                                          utterance_beams=int(p("utterance_beams").value))
+                                          utterance_beams=int(p("utterance_beams").value),
+                                          demo_order_margin=None if float(p("demo_order_margin").value) < 0
+                                          else float(p("demo_order_margin").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -247,7 +247,7 @@ class HighLevelRunner:
         far better (README: of the farthest of several objects 0.86, of a nearer one 0.55). Where each
         object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS)."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
-        if len(picks) < 2:
+        if len(picks) < 2 or command not in picks:  # nothing to choose from, or a pick the head has no entry for
             return command
         scores = self._label_log_likelihoods(picks, cache, mask)
         near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]

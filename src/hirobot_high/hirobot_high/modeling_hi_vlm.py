@@ -63,8 +63,12 @@ class SceneHead(nn.Module):
         super().__init__()
         self.proj = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, len(cfg.scene_labels)))
 
+    def evidence(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, T, D) -> (B, T, K) logits: what each token sees, so where in the image each object is."""
+        return self.proj(tokens)
+
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return torch.logsumexp(self.proj(tokens), dim=1) - math.log(tokens.shape[1])
+        return torch.logsumexp(self.evidence(tokens), dim=1) - math.log(tokens.shape[1])
 
 
 class Layer(nn.Module):

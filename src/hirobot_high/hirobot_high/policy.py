@@ -162,7 +162,8 @@ class HighLevelRunner:
         t0 = time.perf_counter()
         cache, mask, scene = self.prefill(image, turns, state)
         t_prefill = time.perf_counter() - t0
-        trie = self._afforded_trie(scene[0], turns, holding) if self.affordances else self.trie
+        issued = [text for who, text in turns if who == "command"]
+        trie = self._afforded_trie(scene[0], issued, holding) if self.affordances else self.trie
         sep = self.index[SEP]
         dec = {"token": torch.tensor([self.index[CLS]]), "pos": 0, "cache": cache, "mask": mask}
 
@@ -229,10 +230,9 @@ class HighLevelRunner:
 
         said = decode_utterance() if self.cfg.utterance_first else None
         command, cmd_tokens = decode_in(trie)
-        if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None:
-            issued = [text for who, text in turns if who == "command"]
-            if not issued or command != issued[-1]:  # a new pick: one under way is kept, not re-ranked
-                command = self._in_demo_order(image, command, trie, cache, mask)
+        if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
+                and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
+            command = self._in_demo_order(image, command, trie, cache, mask)
         t_cmd = time.perf_counter() - t0
         if on_command is not None:
             on_command(command)
@@ -253,7 +253,7 @@ class HighLevelRunner:
         near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]
         with torch.no_grad():
             _, raw = self.model.see(image_tensor(image, self.cfg.image_size))
-            evidence = self.model.scene_head.proj(raw)[0]  # (G*G, K): which image token sees which object
+            evidence = self.model.scene_head.evidence(raw)[0]  # (G*G, K)
         grid = self.cfg.image_grid
         rows = torch.arange(grid * grid, dtype=torch.float32) // grid
         row = {label: float((evidence[:, self.cfg.scene_labels.index(label)].softmax(0) * rows).sum()) for label in near}
@@ -290,8 +290,7 @@ class HighLevelRunner:
             batch["state"] = joints[None]
         return self.model.prefill(batch, with_scene=True)
 
-    def _afforded_trie(self, scene: torch.Tensor, turns: list, holding: bool | None = None) -> PhraseTrie:
-        issued = [text for who, text in turns if who == "command"]
+    def _afforded_trie(self, scene: torch.Tensor, issued: list, holding: bool | None = None) -> PhraseTrie:
         labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold,
                                          self.gate_puts, holding))
         if labels not in self._tries:

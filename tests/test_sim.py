@@ -307,3 +307,31 @@ def test_the_gripper_reports_what_it_holds_as_its_effort(domain):
     assert not world.grasping().any() and not world.joint_efforts().any()  # let go
     world.close()
 
+
+
+def test_an_item_on_the_shelf_is_not_in_the_basket_pushed_under_it():
+    """Driven too far, the base slides the basket under the shelf's lip, with the shelf's items over its
+    footprint and barely above its rim: they were counted in the basket (task progress for the flat VLA)
+    and, at rest, welded to it. In the basket is past its rim."""
+    import mujoco
+
+    world = World("grocery", 1001, render=False)
+    world.set_base_pose(0.86, 0.0, 0.0)  # the shelf stop is at 0.74
+    world.settle(0.3)
+    on_side = np.zeros(4)
+    mujoco.mju_euler2Quat(on_side, np.array([np.pi / 2, 0.0, 0.0]), "xyz")
+    kitkat = next(o.id for o in world.layout.objects if o.kind == "KitKat")
+    world.set_object_position(kitkat, (1.22, -0.02, 0.313))  # lying on the shelf, over the basket's floor
+    world.data.qpos[world.qadr[kitkat] + 3:world.qadr[kitkat] + 7] = on_side
+    mujoco.mj_forward(world.model, world.data)
+    world.settle(0.5)
+    assert not any(world.in_container(o.id, "basket") for o in world.layout.objects)
+    world.step(world.hold_action())
+    assert kitkat not in world.attached
+    dropped = next(o.id for o in world.layout.objects if o.id != kitkat)
+    world.set_object_position(dropped, world.position("basket") + np.array([-0.03, 0.0, 0.12]))
+    world.settle(1.0)
+    assert world.in_container(dropped, "basket")
+    world.step(world.hold_action())
+    assert dropped in world.attached  # at rest in it, it rides along
+    world.close()

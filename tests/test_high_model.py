@@ -3,6 +3,8 @@ commands stay inside the skill vocabulary, and checkpoints reload or fail clearl
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 import pytest
 import torch
@@ -523,3 +525,91 @@ def test_a_new_pick_goes_to_the_object_the_demos_take_first():
     assert farthest["ordered"] >= 7 and farthest["ordered"] >= farthest["plain"] + 3, farthest  # measured 8 and 3 of 12
     with pytest.raises(ValueError, match="no demo order"):
         HighLevelRunner("checkpoints/high", "sandwich", demo_order_margin=1.0)
+
+
+def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():
+    """The node's history holds a command from the moment it is sent, so a put still under way when the
+    user speaks sits before their words, where p_gen only ever has commands already done: the shipped
+    VLM then went home with the object in its hand after "don't touch the ..." or "that's all". Moved
+    after the words (as p_gen has a command under way), it finishes the put; "wait" still goes home."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.policy import put_under_way_last
+    from hirobot_sim.expert import plan
+    from hirobot_sim.tasks import make_task
+    from hirobot_sim.world import World
+
+    turns = [["user", "clean up the table"], ["command", "pick up the red cup"], ["command", "put the cup in the trash bin"],
+             ["user", "that's all"], ["robot", "Ok, I'll stop here."]]
+    assert put_under_way_last(turns, True) == turns[:2] + turns[3:] + [turns[2]]
+    assert put_under_way_last(turns, False) == put_under_way_last(turns, None) == turns  # done, or not known
+    assert put_under_way_last(turns[:3], True) == turns[:3]  # nothing said since: it is last already
+    picked = turns[:2] + [["user", "that's all"]]
+    assert put_under_way_last(picked, True) == picked  # the latest command is a pick: held, so it is done
+
+    moved = HighLevelRunner("checkpoints/high", "table_bussing")
+    as_sent = HighLevelRunner("checkpoints/high", "table_bussing", put_last=False)
+    puts = {"moved": collections.Counter(), "as_sent": collections.Counter()}
+    answered = 0
+    for seed in range(1000, 1008):
+        world = World("table_bussing", seed)
+        (pick, _, obj), (put, *_) = plan(world.layout, make_task(world.layout, "bus_all"))[:2]
+        world.hold(0, obj)  # the put under way: the object in the gripper
+        other = next(o for o in world.layout.objects if o.id != obj)
+        image, state = world.render("front"), world.state()
+        for said, reply in ((f"don't touch the {other.color} {other.kind}", f"Ok, I'll leave the {other.color} {other.kind}."),
+                            ("that's all, thanks", "Ok, I'll stop here."), ("wait a moment", "Ok, I'll wait.")):
+            history = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["command", pick],
+                       ["command", put], ["user", said], ["robot", reply]]
+            for name, runner in (("moved", moved), ("as_sent", as_sent)):
+                puts[name][said.split()[0]] += runner.decide(image, history, state=state, holding=True).command == put
+            # at the words themselves: the put goes on, and they are answered as they came (with the put
+            # last, p_gen's order says no reply is due)
+            if said.startswith("don't"):
+                history = history[:-1]
+                answer = moved.decide(image, history, state=state, holding=True)
+                answered += answer.command == put and answer.utterance == reply
+        world.close()
+    # measured: don't / that's / wait 8 / 8 / 0 of 8 moved, 0 / 0 / 0 as sent (the oracle: put, put, home)
+    assert puts["moved"]["don't"] >= 7 and puts["moved"]["that's"] >= 7 and puts["moved"]["wait"] <= 1, puts
+    assert puts["as_sent"]["don't"] <= 2 and puts["as_sent"]["that's"] <= 2, puts
+    assert answered >= 7, answered  # measured 8
+
+
+def test_the_robot_does_not_pick_what_it_said_it_would_leave():
+    """Its reply "Ok, I'll leave the X." is its word (said_to_leave: until it says it will get X after
+    all). The shipped VLM, told "don't touch" the object the demos take next and having said it would
+    leave it, still picked it in about half of rendered held-out layouts; keeping its word, never."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.policy import said_to_leave
+    from hirobot_sim.expert import pick_label, plan
+    from hirobot_sim.tasks import make_task
+    from hirobot_sim.world import World
+
+    picks = ["pick up the red plastic cup", "pick up the blue plastic cup", "pick up the roast beef", "go back to home position"]
+    left = [["user", "don't touch the red plastic cup"], ["robot", "Ok, I'll leave the red plastic cup."]]
+    assert said_to_leave(left, picks) == {"pick up the red plastic cup"}
+    assert said_to_leave(left + [["user", "take it after all"], ["robot", "Ok, I'll get the red plastic cup too."]], picks) == set()
+    assert said_to_leave([["robot", "Ok, I'll leave the plastic cup."]], picks) == set(picks[:2])  # both are plastic cups
+    assert said_to_leave([["robot", "Ok, I'll leave the brown roast beef."]], picks) == {"pick up the roast beef"}
+    assert said_to_leave([["user", "Ok, I'll leave the red plastic cup."]], picks) == set()  # only the robot's word
+
+    keeps = HighLevelRunner("checkpoints/high", "table_bussing", keep_word=True)
+    plain = HighLevelRunner("checkpoints/high", "table_bussing", keep_word=False)
+    broken = {"keeps": 0, "plain": 0}
+    for seed in range(1000, 1012):
+        world = World("table_bussing", seed)
+        steps = plan(world.layout, make_task(world.layout, "bus_all"))
+        (pick, _, obj), (put, _, _, dest), nxt = steps[0][:3], steps[1][:4], steps[2][2]
+        bin_ = world.layout.container(dest)
+        world.set_object_position(obj, (bin_.pos[0], bin_.pos[1], 0.03))  # the first put done
+        world.settle(0.5)
+        thing = f"{world.layout.object(nxt).color} {world.layout.object(nxt).kind}"
+        turns = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["command", pick],
+                 ["command", put], ["user", f"don't touch the {thing}"], ["robot", f"Ok, I'll leave the {thing}."]]
+        image, state = world.render("front"), world.state()
+        for name, runner in (("keeps", keeps), ("plain", plain)):
+            broken[name] += runner.decide(image, turns, state=state, holding=False).command == pick_label(world.layout, nxt)
+        world.close()
+    assert broken["keeps"] == 0 and broken["plain"] >= 3, broken  # measured 0 and 6 of 12

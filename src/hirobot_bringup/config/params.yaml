@@ -32,6 +32,8 @@ high_level:
     constrain_utterances: true # say only sentences p_gen taught it (false: free text, which garbles names)
     utterance_beams: 4        # beam width of the search for the likeliest of those sentences
     demo_order_margin: -1.0   # a new pick: the object the demos take first, of those the VLM scores within this many nats of its own; -1: the checkpoint's (1 in bussing), 0: off
+    put_under_way_last: true  # a put still under way (the gripper holds) when the user spoke: after their words, as in training
+    keep_word: true           # no pick of an object the robot has said it will leave ("Ok, I'll leave the bowl.")
 
 text_to_speech:
   ros__parameters:

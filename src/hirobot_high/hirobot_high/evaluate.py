@@ -36,13 +36,14 @@ HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "
 
 
 def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
-                affordance_threshold: float = 0.5, constrain_utterances: bool = True):
+                affordance_threshold: float = 0.5, constrain_utterances: bool = True, put_last: bool = True,
+                keep_word: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
     return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold,
-                           constrain_utterances=constrain_utterances)
+                           constrain_utterances=constrain_utterances, put_last=put_last, keep_word=keep_word)
 
 
 def frame_in(ep, segment) -> int:
@@ -196,13 +197,19 @@ def main(argv=None) -> int:
                     help="ablation: decode the utterance as free text, not inside p_gen's replies")
     ap.add_argument("--no-gripper-feedback", action="store_true",
                     help="decide without the gripper's object detection (the put gate reads the head)")
+    ap.add_argument("--history-as-sent", action="store_true",
+                    help="ablation: a put still under way when the user spoke stays before their words, in the "
+                         "order it was sent (policy.put_under_way_last)")
+    ap.add_argument("--no-keep-word", action="store_true",
+                    help="ablation: the robot may pick what it has said it will leave (policy.said_to_leave)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
     for domain in args.domains.split(","):
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
-                             constrain_utterances=not args.free_utterances)
+                             constrain_utterances=not args.free_utterances, put_last=not args.history_as_sent,
+                             keep_word=not args.no_keep_word)
         grip = not args.no_gripper_feedback
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes, gripper_feedback=grip),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain, gripper_feedback=grip)}

@@ -50,6 +50,9 @@ class HighLevelNode(Node):
         # a new pick goes to the object the demos take first among those the VLM scores within this many
         # nats of its own; negative: the checkpoint's choice (meta demo_order_margins), 0: off
         self.declare_parameter("demo_order_margin", -1.0)
+        # a put still under way when the user spoke goes after their words, where p_gen has it
+        self.declare_parameter("put_under_way_last", True)
+        self.declare_parameter("keep_word", True)  # no pick of what the robot has said it will leave
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -70,7 +73,9 @@ class HighLevelNode(Node):
                                           constrain_utterances=bool(p("constrain_utterances").value),
                                           utterance_beams=int(p("utterance_beams").value),
                                           demo_order_margin=None if float(p("demo_order_margin").value) < 0
-                                          else float(p("demo_order_margin").value))
+                                          else float(p("demo_order_margin").value),
+                                          put_last=bool(p("put_under_way_last").value),
+                                          keep_word=bool(p("keep_word").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -23,7 +23,7 @@ from hirobot_common.checkpoint import load_checkpoint
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .modeling_hi_vlm import CLS, SEP, HiVLM
-from .pgen import CLARIFY, replies
+from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, replies
 
 
 def load_high_level(path) -> tuple[HiVLM, dict]:
@@ -109,6 +109,37 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
     return out
 
 
+def put_under_way_last(turns: list, holding: bool | None) -> list:
+    """The turns in the order p_gen writes them (data.build_examples): there a command before the user's
+    words was done before they came, and the one under way comes last. The node's history holds a
+    command from the moment it is sent, so a put still under way when the user spoke (the gripper
+    still holds its object) sits before their words, where it reads as done: it is moved after them."""
+    if not holding:
+        return turns
+    last = max((i for i, (who, _) in enumerate(turns) if who == "command"), default=None)
+    if last is None or put_object(turns[last][1]) is None or all(who != "user" for who, _ in turns[last + 1:]):
+        return turns
+    return turns[:last] + turns[last + 1:] + [turns[last]]
+
+
+def said_to_leave(turns: list, picks) -> set:
+    """The picks among ``picks`` whose object the robot has said it will leave (p_gen's LEAVE_REPLY) and
+    not since said it will get (ALSO_REPLY): its word, which its commands keep to. A reply names an
+    object as the words did ("napkin", "brown roast beef"); a pick is of it where one name ends the other."""
+    leave = re.compile(re.escape(LEAVE_REPLY).replace(re.escape("{thing}"), "(.+)") + "$")
+    get = re.compile(re.escape(ALSO_REPLY).replace(re.escape("{thing}"), "(.+)") + "$")
+    left: set = set()
+    for who, text in turns:
+        m = (leave.match(text) or get.match(text)) if who == "robot" else None
+        if m is None:
+            continue
+        thing = m.group(1)
+        named = {p for p in picks if p.startswith("pick up the ") and
+                 (p[12:] == thing or p[12:].endswith(" " + thing) or thing.endswith(" " + p[12:]))}
+        left = left | named if m.re is leave else left - named
+    return left
+
+
 class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
     in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
@@ -116,11 +147,14 @@ class HighLevelRunner:
     replies, the likeliest by a beam search ``utterance_beams`` wide (off: free text, greedy).
     ``demo_order_margin``: a new pick goes to the object the demos take first among the afforded picks the
     VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
-    ``demo_order_margins``; 0: off)."""
+    ``demo_order_margins``; 0: off). ``put_last``: a put still under way when the user spoke is read
+    after their words, where p_gen writes a command under way (``put_under_way_last``). ``keep_word``: no
+    pick of an object the robot has said it will leave (``said_to_leave``)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
-                 utterance_beams: int = 4, demo_order_margin: float | None = None):
+                 utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
+                 keep_word: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -148,6 +182,7 @@ class HighLevelRunner:
             if demo_order_margin is None else demo_order_margin
         if self.demo_order_margin and domain not in DEMO_ORDER_ROWS:
             raise ValueError(f"no demo order is known for domain {domain!r} (DEMO_ORDER_ROWS)")
+        self.put_last, self.keep_word = put_last, keep_word
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -160,10 +195,18 @@ class HighLevelRunner:
         ``on_command(label)`` is called as soon as the command is decoded (before the utterance, unless
         the model says it first: HiVLMConfig.utterance_first)."""
         t0 = time.perf_counter()
+        sent = turns
+        if self.put_last:
+            turns = put_under_way_last(turns, holding)
         cache, mask, scene = self.prefill(image, turns, state)
         t_prefill = time.perf_counter() - t0
         issued = [text for who, text in turns if who == "command"]
-        trie = self._afforded_trie(scene[0], issued, holding) if self.affordances else self.trie
+        labels = affordable_skills(self.skills, self.cfg.scene_labels, scene[0], issued, self.affordance_threshold,
+                                   self.gate_puts, holding) if self.affordances else self.skills
+        if self.keep_word:
+            left = said_to_leave(turns, labels)
+            labels = [label for label in labels if label not in left]
+        trie = self._trie(labels)
         sep = self.index[SEP]
         dec = {"token": torch.tensor([self.index[CLS]]), "pos": 0, "cache": cache, "mask": mask}
 
@@ -236,6 +279,13 @@ class HighLevelRunner:
         t_cmd = time.perf_counter() - t0
         if on_command is not None:
             on_command(command)
+        if said is None and turns is not sent:
+            # the words are answered as they came: with the put last, p_gen's order says no reply is due
+            dec["cache"], dec["mask"], _ = self.prefill(image, sent, state)
+            dec["token"], dec["pos"] = torch.tensor([self.index[CLS]]), 0
+            for tok in [self.index[t] for t in token_ids(command)] + [sep]:
+                next_logits()
+                dec["token"] = torch.tensor([tok])
         utterance, utt_tokens = said if said is not None else decode_utterance()
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
@@ -290,9 +340,9 @@ class HighLevelRunner:
             batch["state"] = joints[None]
         return self.model.prefill(batch, with_scene=True)
 
-    def _afforded_trie(self, scene: torch.Tensor, issued: list, holding: bool | None = None) -> PhraseTrie:
-        labels = tuple(affordable_skills(self.skills, self.cfg.scene_labels, scene, issued, self.affordance_threshold,
-                                         self.gate_puts, holding))
+    def _trie(self, labels: list) -> PhraseTrie:
+        """The trie of these skill labels (cached); every skill's where none is writable."""
+        labels = tuple(labels)
         if labels not in self._tries:
             if len(self._tries) > 256:
                 self._tries.clear()

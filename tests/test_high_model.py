@@ -613,3 +613,32 @@ def test_the_robot_does_not_pick_what_it_said_it_would_leave():
             broken[name] += runner.decide(image, turns, state=state, holding=False).command == pick_label(world.layout, nxt)
         world.close()
     assert broken["keeps"] == 0 and broken["plain"] >= 3, broken  # measured 0 and 6 of 12
+
+
+def test_a_first_home_needs_a_margin_over_the_likeliest_pick():
+    """home_margin: a first "go back to home position" while picks are afforded is sent only where the
+    VLM scores it (whole label) that many nats above the likeliest of them, else that pick; a home
+    already under way is kept. The shipped checkpoint sets 1 nat in table bussing (its meta)."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.intent import HOME
+    from hirobot_high.policy import affordable_skills
+    from hirobot_sim.world import World
+
+    world = World("table_bussing", 1000)
+    image, state = world.render("front"), world.state()
+    stop = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["user", "that's all, thanks"]]
+    off = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=0.0, demo_order_margin=0.0)
+    huge = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=100.0, demo_order_margin=0.0)
+    assert HighLevelRunner("checkpoints/high", "table_bussing").home_margin == 1.0
+    assert off.decide(image, stop, state=state, holding=False).command == HOME  # the user asked: sure of it
+    cache, mask, scene = huge.prefill(image, stop, state)
+    afforded = [label for label in affordable_skills(huge.skills, huge.cfg.scene_labels, scene[0], [],
+                                                     huge.affordance_threshold, huge.gate_puts, False)
+                if label.startswith("pick up ")]
+    scores = huge._label_log_likelihoods([HOME] + afforded, cache, mask)
+    assert afforded and scores[HOME] - max(scores[p] for p in afforded) < 100.0
+    assert huge.decide(image, stop, state=state, holding=False).command == max(afforded, key=scores.get)
+    under_way = stop + [["robot", "Ok, I'll stop here."], ["command", HOME]]
+    assert huge.decide(image, under_way, state=state, holding=False).command == HOME
+    world.close()

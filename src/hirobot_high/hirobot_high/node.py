@@ -53,6 +53,8 @@ class HighLevelNode(Node):
         # a put still under way when the user spoke goes after their words, where p_gen has it
         self.declare_parameter("put_under_way_last", True)
         self.declare_parameter("keep_word", True)  # no pick of what the robot has said it will leave
+        # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
+        self.declare_parameter("home_margin", -1.0)
         p = self.get_parameter
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
@@ -75,7 +77,9 @@ class HighLevelNode(Node):
                                           demo_order_margin=None if float(p("demo_order_margin").value) < 0
                                           else float(p("demo_order_margin").value),
                                           put_last=bool(p("put_under_way_last").value),
-                                          keep_word=bool(p("keep_word").value))
+                                          keep_word=bool(p("keep_word").value),
+                                          home_margin=None if float(p("home_margin").value) < 0
+                                          else float(p("home_margin").value))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -22,6 +22,7 @@ from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
+from .intent import HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, replies
 
@@ -149,12 +150,14 @@ class HighLevelRunner:
     VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
     ``demo_order_margins``; 0: off). ``put_last``: a put still under way when the user spoke is read
     after their words, where p_gen writes a command under way (``put_under_way_last``). ``keep_word``: no
-    pick of an object the robot has said it will leave (``said_to_leave``)."""
+    pick of an object the robot has said it will leave (``said_to_leave``). ``home_margin``: a first home
+    needs the VLM to score it this many nats above the likeliest afforded pick, else that pick
+    (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
                  utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
-                 keep_word: bool = True):
+                 keep_word: bool = True, home_margin: float | None = None):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -183,6 +186,8 @@ class HighLevelRunner:
         if self.demo_order_margin and domain not in DEMO_ORDER_ROWS:
             raise ValueError(f"no demo order is known for domain {domain!r} (DEMO_ORDER_ROWS)")
         self.put_last, self.keep_word = put_last, keep_word
+        # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
+        self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -273,6 +278,8 @@ class HighLevelRunner:
 
         said = decode_utterance() if self.cfg.utterance_first else None
         command, cmd_tokens = decode_in(trie)
+        if self.home_margin and command == HOME and said is None and (not issued or issued[-1] != HOME):
+            command = self._home_or_pick(trie, cache, mask)
         if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
                 and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
             command = self._in_demo_order(image, command, trie, cache, mask)
@@ -290,6 +297,17 @@ class HighLevelRunner:
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
         return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
+
+    def _home_or_pick(self, trie: PhraseTrie, cache, mask) -> str:
+        """Home, or the likeliest afforded pick where the VLM scores home (whole label) less than
+        ``home_margin`` nats above it: the first home with work left was a near tie that the history
+        then kept (README)."""
+        picks = [label for label in trie.labels.values() if label.startswith("pick up ")]
+        if not picks:
+            return HOME
+        scores = self._label_log_likelihoods([HOME] + picks, cache, mask)
+        best = max(picks, key=scores.get)
+        return HOME if scores[HOME] - scores[best] >= self.home_margin else best
 
     def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask) -> str:
         """Of the afforded picks the VLM scores (whole label, log-likelihood) within ``demo_order_margin``

@@ -303,17 +303,19 @@ class World:
         hx, hy, hz = c.half
         top = 0.15 if hz <= 0.01 else hz + 0.06  # boards and tables hold stacks; boxes up to their rim
         return abs(local[0]) <= hx + 0.01 and abs(local[1]) <= hy + 0.01 and -0.01 <= local[2] <= top \
-            and not self._resting_outside(obj_id, container_id, center[2])
+            and not (hz > 0.01 and self._resting_above(obj_id, container_id, center[2] + hz - 0.01))
 
-    def _resting_outside(self, obj_id: str, container_id: str, floor_z: float) -> bool:
-        """Whether an object rests on the static world (a table, the shelf) above a container's floor:
-        the basket pushed under the shelf's lip has the shelf's items over its floor and within its
-        rim's reach, on the shelf all the same. (Below the floor: the ground under a bin, which thin
-        things on the bin's floor touch through it.)"""
+    def _resting_above(self, obj_id: str, container_id: str, height: float) -> bool:
+        """Whether an object rests on the static world (a table, the shelf; not the container itself) at
+        ``height`` or above: a box
+        holds what is below its rim, and the grocery basket pushed under the shelf's lip has the shelf's
+        items over its floor and within its rim's reach, on the shelf all the same."""
         m, d = self.model, self.data
         geoms, points = d.contact.geom[:d.ncon], d.contact.pos[:d.ncon]
         bodies = m.geom_bodyid[geoms]  # (contacts, 2)
-        mine = (bodies == self.body[obj_id]).any(axis=1) & (points[:, 2] > floor_z + 0.01)
+        # touched from below (a table's underside above a tall item in the basket does not hold it)
+        mine = (bodies == self.body[obj_id]).any(axis=1) & (points[:, 2] >= height) \
+            & (points[:, 2] < self.position(obj_id)[2] - 0.002)
         others = bodies[mine][bodies[mine] != self.body[obj_id]]
         return bool(((m.body_weldid[others] == 0) & (others != m.body(container_id).id)).any())
 

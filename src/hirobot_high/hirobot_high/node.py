@@ -56,6 +56,10 @@ class HighLevelNode(Node):
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
         p = self.get_parameter
+
+        def checkpoints_choice(name: str) -> float | None:  # a negative margin: the checkpoint meta's
+            return None if float(p(name).value) < 0 else float(p(name).value)
+
         self.domain = str(p("domain").value)
         if self.domain not in OVERVIEW_CAMERA:
             raise ValueError(f"unknown domain {self.domain!r}; known: {', '.join(OVERVIEW_CAMERA)}")
@@ -74,12 +78,10 @@ class HighLevelNode(Node):
                                           affordance_threshold=float(p("affordance_threshold").value),
                                           constrain_utterances=bool(p("constrain_utterances").value),
                                           utterance_beams=int(p("utterance_beams").value),
-                                          demo_order_margin=None if float(p("demo_order_margin").value) < 0
-                                          else float(p("demo_order_margin").value),
+                                          demo_order_margin=checkpoints_choice("demo_order_margin"),
                                           put_last=bool(p("put_under_way_last").value),
                                           keep_word=bool(p("keep_word").value),
-                                          home_margin=None if float(p("home_margin").value) < 0
-                                          else float(p("home_margin").value))
+                                          home_margin=checkpoints_choice("home_margin"))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

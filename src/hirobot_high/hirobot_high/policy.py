@@ -123,21 +123,26 @@ def put_under_way_last(turns: list, holding: bool | None) -> list:
     return turns[:last] + turns[last + 1:] + [turns[last]]
 
 
+def _reply_pattern(template: str) -> re.Pattern:
+    return re.compile(re.escape(template).replace(re.escape("{thing}"), "(.+)") + "$")
+
+
+_LEAVE, _GET = _reply_pattern(LEAVE_REPLY), _reply_pattern(ALSO_REPLY)
+
+
 def said_to_leave(turns: list, picks) -> set:
     """The picks among ``picks`` whose object the robot has said it will leave (p_gen's LEAVE_REPLY) and
     not since said it will get (ALSO_REPLY): its word, which its commands keep to. A reply names an
     object as the words did ("napkin", "brown roast beef"); a pick is of it where one name ends the other."""
-    leave = re.compile(re.escape(LEAVE_REPLY).replace(re.escape("{thing}"), "(.+)") + "$")
-    get = re.compile(re.escape(ALSO_REPLY).replace(re.escape("{thing}"), "(.+)") + "$")
     left: set = set()
     for who, text in turns:
-        m = (leave.match(text) or get.match(text)) if who == "robot" else None
+        m = (_LEAVE.match(text) or _GET.match(text)) if who == "robot" else None
         if m is None:
             continue
         thing = m.group(1)
         named = {p for p in picks if p.startswith("pick up the ") and
                  (p[12:] == thing or p[12:].endswith(" " + thing) or thing.endswith(" " + p[12:]))}
-        left = left | named if m.re is leave else left - named
+        left = left | named if m.re is _LEAVE else left - named
     return left
 
 

@@ -307,9 +307,9 @@ class World:
 
     def _resting_above(self, obj_id: str, container_id: str, height: float) -> bool:
         """Whether an object rests on the static world (a table, the shelf; not the container itself) at
-        ``height`` or above: a box
-        holds what is below its rim, and the grocery basket pushed under the shelf's lip has the shelf's
-        items over its floor and within its rim's reach, on the shelf all the same."""
+        ``height`` or above: a box holds what is below its rim, and the grocery basket pushed under the
+        shelf's lip has the shelf's items over its floor and within its rim's reach, on the shelf all
+        the same."""
         m, d = self.model, self.data
         geoms, points = d.contact.geom[:d.ncon], d.contact.pos[:d.ncon]
         bodies = m.geom_bodyid[geoms]  # (contacts, 2)

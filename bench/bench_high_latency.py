@@ -3,7 +3,7 @@
   source scripts/env.bash && python bench/bench_high_latency.py [--checkpoint checkpoints/high] [--n 30]
 
 1. In process: prefill (image + conversation -> KV cache), per-token decode, time to the command
-   (the low level can act), and the whole answer (command + utterance), over held-out-style turns;
+   (the low level can act: after the utterance, which binds it, so the whole answer), over held-out-style turns;
    the utterance searched inside p_gen's replies (what the node does) and, for comparison, free.
 2. Across processes: the robot bridge (camera) and the high_level node run as their own processes;
    this process publishes interjections on /hirobot/interjection and times the arrival of the

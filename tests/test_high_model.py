@@ -576,28 +576,46 @@ def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():
     assert answered >= 7, answered  # measured 8
 
 
+def test_the_robots_word_rules_out_picks():
+    """word_rules_out: "Ok, I'll leave the X." rules out X's pick until "Ok, I'll get the X too."; the
+    domain's stop reply every new pick but what a finish keeps (intent: the top slice, the basket)
+    and what it says it will get after; only the robot's own words count."""
+    from hirobot_high.policy import word_rules_out
+
+    picks = ["pick up the red plastic cup", "pick up the blue plastic cup", "pick up the roast beef", "go back to home position"]
+    left = [["user", "don't touch the red plastic cup"], ["robot", "Ok, I'll leave the red plastic cup."]]
+    assert word_rules_out(left, picks, "table_bussing") == {"pick up the red plastic cup"}
+    got = left + [["user", "take it after all"], ["robot", "Ok, I'll get the red plastic cup too."]]
+    assert word_rules_out(got, picks, "table_bussing") == set()
+    assert word_rules_out([["robot", "Ok, I'll leave the plastic cup."]], picks, "table_bussing") == set(picks[:2])
+    assert word_rules_out([["robot", "Ok, I'll leave the brown roast beef."]], picks, "sandwich") == {"pick up the roast beef"}
+    assert word_rules_out([["user", "Ok, I'll leave the red plastic cup."]], picks, "table_bussing") == set()
+
+    stop = [["user", "that's all"], ["robot", "Ok, I'll stop here."], ["command", "go back to home position"]]
+    assert word_rules_out(stop, picks, "table_bussing") == set(picks[:3])
+    also = stop + [["user", "oh, the roast beef too"], ["robot", "Ok, I'll get the roast beef too."]]
+    assert word_rules_out(also, picks, "table_bussing") == set(picks[:2])
+    assert word_rules_out(stop, picks, "sandwich") == set()  # another domain's stop reply
+    sandwich = ["pick up one slice of bread", "pick up the ham", "put the ham on the bread", "put the bread on top"]
+    finish = [["user", "ok we're done"], ["robot", "Ok, I'll finish the sandwich now."]]
+    assert word_rules_out(finish, sandwich, "sandwich") == {"pick up the ham"}
+    grocery = ["pick up the basket", "pick up the KitKat", "go to the table"]
+    assert word_rules_out([["robot", "Ok, let's go to the checkout."]], grocery, "grocery") == {"pick up the KitKat"}
+
+
 def test_the_robot_does_not_pick_what_it_said_it_would_leave():
-    """Its reply "Ok, I'll leave the X." is its word (said_to_leave: until it says it will get X after
-    all). The shipped VLM, told "don't touch" the object the demos take next and having said it would
-    leave it, still picked it in about half of rendered held-out layouts; keeping its word, never."""
+    """The shipped VLM, told "don't touch" the object the demos take next, says it will leave it and
+    still picks it in some rendered held-out layouts: its word said before (in the history) and said
+    with the command (the reply decoded after it) both bind the command with keep_word, never without."""
     import os
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from hirobot_high.policy import said_to_leave
     from hirobot_sim.expert import pick_label, plan
     from hirobot_sim.tasks import make_task
     from hirobot_sim.world import World
 
-    picks = ["pick up the red plastic cup", "pick up the blue plastic cup", "pick up the roast beef", "go back to home position"]
-    left = [["user", "don't touch the red plastic cup"], ["robot", "Ok, I'll leave the red plastic cup."]]
-    assert said_to_leave(left, picks) == {"pick up the red plastic cup"}
-    assert said_to_leave(left + [["user", "take it after all"], ["robot", "Ok, I'll get the red plastic cup too."]], picks) == set()
-    assert said_to_leave([["robot", "Ok, I'll leave the plastic cup."]], picks) == set(picks[:2])  # both are plastic cups
-    assert said_to_leave([["robot", "Ok, I'll leave the brown roast beef."]], picks) == {"pick up the roast beef"}
-    assert said_to_leave([["user", "Ok, I'll leave the red plastic cup."]], picks) == set()  # only the robot's word
-
     keeps = HighLevelRunner("checkpoints/high", "table_bussing", keep_word=True)
     plain = HighLevelRunner("checkpoints/high", "table_bussing", keep_word=False)
-    broken = {"keeps": 0, "plain": 0}
+    broken = {"keeps": 0, "plain": 0, "keeps now": 0, "plain now": 0}
     for seed in range(1000, 1012):
         world = World("table_bussing", seed)
         steps = plan(world.layout, make_task(world.layout, "bus_all"))
@@ -606,13 +624,17 @@ def test_the_robot_does_not_pick_what_it_said_it_would_leave():
         world.set_object_position(obj, (bin_.pos[0], bin_.pos[1], 0.03))  # the first put done
         world.settle(0.5)
         thing = f"{world.layout.object(nxt).color} {world.layout.object(nxt).kind}"
-        turns = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["command", pick],
-                 ["command", put], ["user", f"don't touch the {thing}"], ["robot", f"Ok, I'll leave the {thing}."]]
+        words = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["command", pick],
+                 ["command", put], ["user", f"don't touch the {thing}"]]
         image, state = world.render("front"), world.state()
         for name, runner in (("keeps", keeps), ("plain", plain)):
-            broken[name] += runner.decide(image, turns, state=state, holding=False).command == pick_label(world.layout, nxt)
+            history = runner.decide(image, words + [["robot", f"Ok, I'll leave the {thing}."]], state=state, holding=False)
+            broken[name] += history.command == pick_label(world.layout, nxt)
+            now = runner.decide(image, words, state=state, holding=False)
+            broken[name + " now"] += now.command == pick_label(world.layout, nxt) and now.utterance == f"Ok, I'll leave the {thing}."
         world.close()
-    assert broken["keeps"] == 0 and broken["plain"] >= 3, broken  # measured 0 and 6 of 12
+    # measured 0 / 6 of 12 with the reply in the history, 0 / 8 with the reply said with the command
+    assert broken["keeps"] == 0 and broken["keeps now"] == 0 and broken["plain"] >= 3 and broken["plain now"] >= 4, broken
 
 
 def test_a_first_home_needs_a_margin_over_the_likeliest_pick():
@@ -629,7 +651,7 @@ def test_a_first_home_needs_a_margin_over_the_likeliest_pick():
     image, state = world.render("front"), world.state()
     stop = [["user", "clean up the table"], ["robot", "Sure, I'll clean up the table."], ["user", "that's all, thanks"]]
     off = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=0.0, demo_order_margin=0.0)
-    huge = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=100.0, demo_order_margin=0.0)
+    huge = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=100.0, demo_order_margin=0.0, keep_word=False)
     assert HighLevelRunner("checkpoints/high", "table_bussing").home_margin == 1.0
     assert off.decide(image, stop, state=state, holding=False).command == HOME  # the user asked: sure of it
     cache, mask, scene = huge.prefill(image, stop, state)
@@ -638,7 +660,11 @@ def test_a_first_home_needs_a_margin_over_the_likeliest_pick():
                 if label.startswith("pick up ")]
     scores = huge._label_log_likelihoods([HOME] + afforded, cache, mask)
     assert afforded and scores[HOME] - max(scores[p] for p in afforded) < 100.0
-    assert huge.decide(image, stop, state=state, holding=False).command == max(afforded, key=scores.get)
+    margin = huge.decide(image, stop, state=state, holding=False)
+    assert margin.command == max(afforded, key=scores.get) and margin.utterance == "Ok, I'll stop here."
     under_way = stop + [["robot", "Ok, I'll stop here."], ["command", HOME]]
     assert huge.decide(image, under_way, state=state, holding=False).command == HOME
+    # its word said with the command outranks the margin: "Ok, I'll stop here." rules the picks out
+    kept = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=100.0, demo_order_margin=0.0)
+    assert kept.decide(image, stop, state=state, holding=False).command == HOME
     world.close()

@@ -201,7 +201,7 @@ def main(argv=None) -> int:
                     help="ablation: a put still under way when the user spoke stays before their words, in the "
                          "order it was sent (policy.put_under_way_last)")
     ap.add_argument("--no-keep-word", action="store_true",
-                    help="ablation: the robot may pick what it has said it will leave (policy.said_to_leave)")
+                    help="ablation: the robot may pick what it has said it will leave (policy.word_rules_out)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}

@@ -52,7 +52,7 @@ class HighLevelNode(Node):
         self.declare_parameter("demo_order_margin", -1.0)
         # a put still under way when the user spoke goes after their words, where p_gen has it
         self.declare_parameter("put_under_way_last", True)
-        self.declare_parameter("keep_word", True)  # no pick of what the robot has said it will leave
+        self.declare_parameter("keep_word", True)  # no pick that the robot's own words rule out
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
         p = self.get_parameter
@@ -175,7 +175,7 @@ class HighLevelNode(Node):
         fresh = joints is not None and time.monotonic() - joints[0] <= self.max_image_age
         state, holding = (joints[1], joints[2]) if fresh else (None, None)
 
-        def publish(skill: str) -> None:  # as soon as the command is decoded: the utterance can wait
+        def publish(skill: str) -> None:  # as soon as the command is final, before the speech
             self.seq += 1
             cmd = Command(seq=self.seq, skill=skill, trigger=trigger, user_text=user_text)
             cmd.stamp = stamp

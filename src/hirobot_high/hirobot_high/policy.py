@@ -24,7 +24,7 @@ from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .intent import HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
-from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, replies
+from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, STOP_REPLY, replies
 
 
 def load_high_level(path) -> tuple[HiVLM, dict]:
@@ -128,21 +128,35 @@ def _reply_pattern(template: str) -> re.Pattern:
 
 
 _LEAVE, _GET = _reply_pattern(LEAVE_REPLY), _reply_pattern(ALSO_REPLY)
+# the picks a finish still leaves to do, as intent's "finish" has it: the sandwich's top slice, the basket
+FINISH_KEEPS = {"sandwich": "pick up one slice of bread", "grocery": "pick up the basket"}
 
 
-def said_to_leave(turns: list, picks) -> set:
-    """The picks among ``picks`` whose object the robot has said it will leave (p_gen's LEAVE_REPLY) and
-    not since said it will get (ALSO_REPLY): its word, which its commands keep to. A reply names an
-    object as the words did ("napkin", "brown roast beef"); a pick is of it where one name ends the other."""
-    left: set = set()
+def word_rules_out(turns: list, picks, domain: str) -> set:
+    """The picks among ``picks`` that the robot's own word rules out, which its commands keep to: an
+    object it has said it will leave (p_gen's LEAVE_REPLY) and not since said it will get (ALSO_REPLY),
+    and after it has said it will stop (STOP_REPLY: intent's "finish") every new pick but FINISH_KEEPS' and
+    those it has said since it will get. A reply names an object as the words did ("napkin", "brown roast
+    beef"); a pick is of it where one name ends the other."""
+    left, added, finished = set(), set(), False
     for who, text in turns:
-        m = (_LEAVE.match(text) or _GET.match(text)) if who == "robot" else None
+        if who != "robot":
+            continue
+        if text == STOP_REPLY[domain]:
+            finished, added = True, set()
+            continue
+        m = _LEAVE.match(text) or _GET.match(text)
         if m is None:
             continue
         thing = m.group(1)
         named = {p for p in picks if p.startswith("pick up the ") and
                  (p[12:] == thing or p[12:].endswith(" " + thing) or thing.endswith(" " + p[12:]))}
-        left = left | named if m.re is _LEAVE else left - named
+        if m.re is _LEAVE:
+            left, added = left | named, added - named
+        else:
+            left, added = left - named, added | named
+    if finished:
+        left |= {p for p in picks if p.startswith("pick up ") and p != FINISH_KEEPS.get(domain)} - added
     return left
 
 
@@ -155,7 +169,7 @@ class HighLevelRunner:
     VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
     ``demo_order_margins``; 0: off). ``put_last``: a put still under way when the user spoke is read
     after their words, where p_gen writes a command under way (``put_under_way_last``). ``keep_word``: no
-    pick of an object the robot has said it will leave (``said_to_leave``). ``home_margin``: a first home
+    pick that the robot's own word rules out, said before or with it (``word_rules_out``). ``home_margin``: a first home
     needs the VLM to score it this many nats above the likeliest afforded pick, else that pick
     (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
 
@@ -202,8 +216,8 @@ class HighLevelRunner:
         ``state``: the robot's joint state (World.state layout), used when the model takes it
         (HiVLMConfig.state_dim; None or not finite: decided without it); ``holding``: whether the
         gripper holds an object (its object detection, for the put gate; None: not known).
-        ``on_command(label)`` is called as soon as the command is decoded (before the utterance, unless
-        the model says it first: HiVLMConfig.utterance_first)."""
+        ``on_command(label)`` is called as soon as the command is final, before decide returns: after the
+        utterance, which binds it with ``keep_word``."""
         t0 = time.perf_counter()
         sent = turns
         if self.put_last:
@@ -214,11 +228,13 @@ class HighLevelRunner:
         labels = affordable_skills(self.skills, self.cfg.scene_labels, scene[0], issued, self.affordance_threshold,
                                    self.gate_puts, holding) if self.affordances else self.skills
         if self.keep_word:
-            left = said_to_leave(turns, labels)
-            labels = [label for label in labels if label not in left]
-        trie = self._trie(labels)
+            ruled = word_rules_out(turns, labels, self.domain)
+            labels = [label for label in labels if label not in ruled]
         sep = self.index[SEP]
-        dec = {"token": torch.tensor([self.index[CLS]]), "pos": 0, "cache": cache, "mask": mask}
+        dec = {}
+
+        def start_command():
+            dec.update(token=torch.tensor([self.index[CLS]]), pos=0, cache=cache, mask=mask)
 
         def next_logits():
             logits, dec["cache"], dec["mask"] = self.model.step(dec["token"], dec["pos"], dec["cache"], dec["mask"])
@@ -281,16 +297,19 @@ class HighLevelRunner:
             dec["token"] = torch.tensor([sep])  # a cut-off utterance still ends the part
             return tidy(self.tokenizer.decode([self.cfg.vocab[i] for i in ids])), len(ids) + 1
 
+        def choose_command(labels: list, said) -> tuple[str, int]:
+            trie = self._trie(labels)
+            command, tokens = decode_in(trie)
+            if self.home_margin and command == HOME and said is None and (not issued or issued[-1] != HOME):
+                command = self._home_or_pick(trie, cache, mask)
+            if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
+                    and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
+                command = self._in_demo_order(image, command, trie, cache, mask)
+            return command, tokens
+
+        start_command()
         said = decode_utterance() if self.cfg.utterance_first else None
-        command, cmd_tokens = decode_in(trie)
-        if self.home_margin and command == HOME and said is None and (not issued or issued[-1] != HOME):
-            command = self._home_or_pick(trie, cache, mask)
-        if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
-                and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
-            command = self._in_demo_order(image, command, trie, cache, mask)
-        t_cmd = time.perf_counter() - t0
-        if on_command is not None:
-            on_command(command)
+        command, cmd_tokens = choose_command(labels, said)
         if said is None and turns is not sent:
             # the words are answered as they came: with the put last, p_gen's order says no reply is due
             dec["cache"], dec["mask"], _ = self.prefill(image, sent, state)
@@ -301,6 +320,15 @@ class HighLevelRunner:
         utterance, utt_tokens = said if said is not None else decode_utterance()
         if turns and turns[-1][0] == "user" and unintelligible(turns[-1][1]):
             utterance = CLARIFY  # not understood: ask, never act on a guess of what it meant
+        if self.keep_word and utterance:
+            # its word said now binds this command too ("Ok, I'll leave the napkin." with the napkin's pick)
+            ruled = word_rules_out(turns + [["robot", utterance]], labels, self.domain)
+            if command in ruled and len(ruled) < len(labels):
+                start_command()
+                command, cmd_tokens = choose_command([label for label in labels if label not in ruled], said)
+        t_cmd = time.perf_counter() - t0
+        if on_command is not None:
+            on_command(command)
         return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
 
     def _home_or_pick(self, trie: PhraseTrie, cache, mask) -> str:

@@ -25,15 +25,24 @@ import time
 
 import numpy as np
 
-SCRIPTS = {  # (seconds after start, topic kind, words)
-    "table_bussing": [(1.0, "prompt", "clean up only the trash, not the dishes"), (14.0, "interjection", "that's not trash"),
-                      (28.0, "interjection", "leave the rest")],
+SCRIPTS = {  # (seconds after start, topic kind, words[, cue: said once the robot does this, CUE_WAIT_S at most])
+    "table_bussing": [(1.0, "prompt", "clean up only the trash, not the dishes"),
+                      (12.0, "interjection", "that's not trash", "holds_non_trash"), (28.0, "interjection", "leave the rest")],
     "sandwich": [(1.0, "prompt", "make me a sandwich, I'm allergic to pickles"), (25.0, "interjection", "no cheese please"),
                  (60.0, "interjection", "that's enough")],
     "grocery": [(1.0, "prompt", "get me something sweet"), (20.0, "interjection", "I also want a KitKat")],
 }
 TASKS = {"table_bussing": "only_trash", "sandwich": "no:pickles", "grocery": "sweet:1"}  # what the script asks for: scored
 CAMERAS = {"table_bussing": ("front", "wrist"), "sandwich": ("base", "left_wrist"), "grocery": ("base", "left_wrist")}
+CUE_WAIT_S = 10.0  # a cued line that has waited this long is said anyway
+
+
+def picked_category(domain: str, pick: str) -> str | None:
+    """The catalog category (dish, utensil, trash, ...) of what a pick command names; None if no pick."""
+    from hirobot_sim.catalog import kinds
+
+    names = [k for k in kinds(domain) if pick.startswith("pick up ") and pick.endswith(" " + k.name)]
+    return max(names, key=lambda k: len(k.name)).category if names else None
 
 
 class Director:
@@ -42,7 +51,7 @@ class Director:
     def __init__(self, node, domain: str, video_path: pathlib.Path, fps: float = 10.0, spoken: bool = False):
         import cv2
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Image
+        from sensor_msgs.msg import Image, JointState
         from std_msgs.msg import String
 
         from hirobot_common import topics
@@ -62,6 +71,8 @@ class Director:
         safe_subscription(node, Command, topics.COMMAND, self.on_command, 20)
         safe_subscription(node, Utterance, topics.UTTERANCE, self.on_utterance, 20)
         safe_subscription(node, EpisodeStatus, topics.EPISODE_STATUS, self.on_status, 10)
+        safe_subscription(node, JointState, topics.JOINT_STATES, self.on_joints, sensor)
+        self.holding, self.last_pick = False, ""
         self.pubs = {"prompt": node.create_publisher(String, topics.PROMPT, 10),
                      "interjection": node.create_publisher(String, topics.INTERJECTION, 10)}
         self.String = String
@@ -86,6 +97,8 @@ class Director:
             if msg.skill != self.command:
                 self.commands.append(msg.skill)
             self.command = msg.skill
+            if msg.skill.startswith("pick up "):
+                self.last_pick = msg.skill
 
     def on_utterance(self, msg) -> None:
         self.robot = msg.text
@@ -93,6 +106,23 @@ class Director:
 
     def on_status(self, msg) -> None:
         self.status = msg
+
+    def on_joints(self, msg) -> None:
+        from hirobot_common.ros_util import gripper_holding
+
+        self.holding = bool(gripper_holding(msg.name, msg.effort))
+
+    def cue_met(self, line: tuple, t: float) -> bool:
+        """Whether a script line is due at ``t``: its time has come, and its cue, if any, is seen (or it
+        has waited CUE_WAIT_S). ``holds_non_trash``: the gripper holds what the robot last picked, and
+        that is not trash, the moment "that's not trash" is meant for."""
+        if t < line[0]:
+            return False
+        if len(line) < 4 or t >= line[0] + CUE_WAIT_S:
+            return True
+        if line[3] == "holds_non_trash":
+            return self.holding and picked_category(self.domain, self.last_pick) not in (None, "trash")
+        raise ValueError(f"unknown script cue {line[3]!r}")
 
     def say(self, kind: str, words: str) -> None:
         self.user = words
@@ -221,8 +251,8 @@ def run(args) -> int:
         t0 = time.monotonic()
         try:
             while (t := time.monotonic() - t0) < args.seconds:
-                while script and t >= script[0][0]:
-                    director.say(*script.pop(0)[1:])
+                while script and director.cue_met(script[0], t):
+                    director.say(*script.pop(0)[1:3])
                 director.film(t)
                 time.sleep(max(0.0, t0 + director.frames / 10.0 - time.monotonic()))
         except KeyboardInterrupt:

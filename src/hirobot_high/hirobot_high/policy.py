@@ -300,11 +300,12 @@ class HighLevelRunner:
         def choose_command(labels: list, said) -> tuple[str, int]:
             trie = self._trie(labels)
             command, tokens = decode_in(trie)
+            scores = None  # whole-label scores, once a rule has needed them
             if self.home_margin and command == HOME and said is None and (not issued or issued[-1] != HOME):
-                command = self._home_or_pick(trie, cache, mask)
+                command, scores = self._home_or_pick(trie, cache, mask)
             if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
                     and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
-                command = self._in_demo_order(image, command, trie, cache, mask)
+                command = self._in_demo_order(image, command, trie, cache, mask, scores)
             return command, tokens
 
         start_command()
@@ -331,26 +332,28 @@ class HighLevelRunner:
             on_command(command)
         return Decision(command, utterance, t_prefill, t_cmd, time.perf_counter() - t0, cmd_tokens, utt_tokens)
 
-    def _home_or_pick(self, trie: PhraseTrie, cache, mask) -> str:
+    def _home_or_pick(self, trie: PhraseTrie, cache, mask) -> tuple[str, dict | None]:
         """Home, or the likeliest afforded pick where the VLM scores home (whole label) less than
         ``home_margin`` nats above it: the first home with work left was a near tie that the history
-        then kept (README)."""
+        then kept (README). Also returns the whole-label scores it took (None: no pick to weigh)."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ")]
         if not picks:
-            return HOME
+            return HOME, None
         scores = self._label_log_likelihoods([HOME] + picks, cache, mask)
         best = max(picks, key=scores.get)
-        return HOME if scores[HOME] - scores[best] >= self.home_margin else best
+        return (HOME if scores[HOME] - scores[best] >= self.home_margin else best), scores
 
-    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask) -> str:
+    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask, scores: dict | None = None) -> str:
         """Of the afforded picks the VLM scores (whole label, log-likelihood) within ``demo_order_margin``
         nats of its own ``command``, the one its demos' order takes first: the low level takes that one
         far better (README: of the farthest of several objects 0.86, of a nearer one 0.55). Where each
-        object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS)."""
+        object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS).
+        ``scores``: whole-label scores already taken for this prefix (``_home_or_pick``'s), reused."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
         if len(picks) < 2 or command not in picks:  # nothing to choose from, or a pick the head has no entry for
             return command
-        scores = self._label_log_likelihoods(picks, cache, mask)
+        if scores is None:
+            scores = self._label_log_likelihoods(picks, cache, mask)
         near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]
         with torch.no_grad():
             _, raw = self.model.see(image_tensor(image, self.cfg.image_size))

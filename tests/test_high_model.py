@@ -603,6 +603,37 @@ def test_the_robots_word_rules_out_picks():
     assert word_rules_out([["robot", "Ok, let's go to the checkout."]], grocery, "grocery") == {"pick up the KitKat"}
 
 
+def test_the_gripper_gates_picks_and_puts_in_every_domain():
+    """gripper_allows: holding something, no pick; holding nothing, no put; not known, everything. The
+    sandwich VLM (no grounding head gate there) with the grip read never asks for a put with an empty
+    hand nor a pick with a full one."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.policy import gripper_allows
+    from hirobot_sim.world import World
+
+    labels = ["pick up the ham", "put the ham on the bread", "go back to home position"]
+    assert gripper_allows(labels, True) == labels[1:]
+    assert gripper_allows(labels, False) == [labels[0], labels[2]]
+    assert gripper_allows(labels, None) == labels
+
+    runner = HighLevelRunner("checkpoints/high", "sandwich")
+    assert not runner.affordances  # the gate is the gripper's alone here
+    world = World("sandwich", 1000)
+    image, state = world.render("base"), world.state()
+    turns = [["user", "make me a ham sandwich"], ["robot", "Sure, I'll make you a ham and cheese sandwich."],
+             ["command", "pick up one slice of bread"]]
+    plain = HighLevelRunner("checkpoints/high", "sandwich", grip_gate=False)
+    broken = 0
+    for holding in (True, False):
+        for history in (turns, turns + [["command", "put the bread on the cutting board"], ["command", "pick up the ham"]]):
+            command = runner.decide(image, history, state=state, holding=holding).command
+            assert not command.startswith("pick up " if holding else "put "), (holding, history[-1], command)
+            broken += plain.decide(image, history, state=state, holding=holding).command.startswith("pick up " if holding else "put ")
+    assert broken >= 1, broken  # measured 2 of 4: holding the grasped slice or ham, it kept the pick
+    world.close()
+
+
 def test_the_robot_does_not_pick_what_it_said_it_would_leave():
     """The shipped VLM, told "don't touch" the object the demos take next, says it will leave it and
     still picks it in some rendered held-out layouts: its word said before (in the history) and said

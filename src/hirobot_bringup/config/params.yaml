@@ -34,6 +34,7 @@ high_level:
     demo_order_margin: -1.0   # a new pick: the object the demos take first, of those the VLM scores within this many nats of its own; -1: the checkpoint's (1 in bussing), 0: off
     put_under_way_last: true  # a put still under way (the gripper holds) when the user spoke: after their words, as in training
     keep_word: true           # no pick its own words rule out ("Ok, I'll leave the bowl.", "Ok, I'll stop here."), said before or now
+    grip_gate: true           # the gripper holds something: no pick; it holds nothing: no put (every domain)
     home_margin: -1.0         # a first home with picks afforded needs this many nats over the likeliest pick; -1: the checkpoint's (1 in bussing), 0: off
 
 text_to_speech:

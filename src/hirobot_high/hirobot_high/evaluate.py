@@ -37,13 +37,14 @@ HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "
 
 def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
                 affordance_threshold: float = 0.5, constrain_utterances: bool = True, put_last: bool = True,
-                keep_word: bool = True):
+                keep_word: bool = True, grip_gate: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
     return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold,
-                           constrain_utterances=constrain_utterances, put_last=put_last, keep_word=keep_word)
+                           constrain_utterances=constrain_utterances, put_last=put_last, keep_word=keep_word,
+                           grip_gate=grip_gate)
 
 
 def frame_in(ep, segment) -> int:
@@ -202,6 +203,9 @@ def main(argv=None) -> int:
                          "order it was sent (policy.put_under_way_last)")
     ap.add_argument("--no-keep-word", action="store_true",
                     help="ablation: the robot may pick what it has said it will leave (policy.word_rules_out)")
+    ap.add_argument("--no-grip-gate", action="store_true",
+                    help="ablation: picks and puts whatever the gripper holds (policy.gripper_allows; bussing's put "
+                         "gate still reads it)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
@@ -209,7 +213,7 @@ def main(argv=None) -> int:
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
                              constrain_utterances=not args.free_utterances, put_last=not args.history_as_sent,
-                             keep_word=not args.no_keep_word)
+                             keep_word=not args.no_keep_word, grip_gate=not args.no_grip_gate)
         grip = not args.no_gripper_feedback
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes, gripper_feedback=grip),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain, gripper_feedback=grip)}

@@ -53,6 +53,7 @@ class HighLevelNode(Node):
         # a put still under way when the user spoke goes after their words, where p_gen has it
         self.declare_parameter("put_under_way_last", True)
         self.declare_parameter("keep_word", True)  # no pick that the robot's own words rule out
+        self.declare_parameter("grip_gate", True)  # the gripper holds something: no pick; nothing: no put
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
         p = self.get_parameter
@@ -81,6 +82,7 @@ class HighLevelNode(Node):
                                           demo_order_margin=checkpoints_choice("demo_order_margin"),
                                           put_last=bool(p("put_under_way_last").value),
                                           keep_word=bool(p("keep_word").value),
+                                          grip_gate=bool(p("grip_gate").value),
                                           home_margin=checkpoints_choice("home_margin"))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")

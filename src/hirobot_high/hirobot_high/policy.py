@@ -110,6 +110,15 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
     return out
 
 
+def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
+    """What the gripper's object detection allows: while it holds something no pick (the hand is
+    full), while it holds nothing no put (there is nothing to put); not known (None), everything."""
+    if holding is None:
+        return labels
+    ruled = "pick up " if holding else "put "
+    return [label for label in labels if not label.startswith(ruled)]
+
+
 def put_under_way_last(turns: list, holding: bool | None) -> list:
     """The turns in the order p_gen writes them (data.build_examples): there a command before the user's
     words was done before they came, and the one under way comes last. The node's history holds a
@@ -169,14 +178,16 @@ class HighLevelRunner:
     VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
     ``demo_order_margins``; 0: off). ``put_last``: a put still under way when the user spoke is read
     after their words, where p_gen writes a command under way (``put_under_way_last``). ``keep_word``: no
-    pick that the robot's own word rules out, said before or with it (``word_rules_out``). ``home_margin``: a first home
+    pick that the robot's own word rules out, said before or with it (``word_rules_out``). ``grip_gate``: no
+    pick while the gripper holds something, no put while it holds nothing (``gripper_allows``; in every domain,
+    where the put gate, with affordances, is bussing's only). ``home_margin``: a first home
     needs the VLM to score it this many nats above the likeliest afforded pick, else that pick
     (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
                  utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
-                 keep_word: bool = True, home_margin: float | None = None):
+                 keep_word: bool = True, home_margin: float | None = None, grip_gate: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -204,7 +215,7 @@ class HighLevelRunner:
             if demo_order_margin is None else demo_order_margin
         if self.demo_order_margin and domain not in DEMO_ORDER_ROWS:
             raise ValueError(f"no demo order is known for domain {domain!r} (DEMO_ORDER_ROWS)")
-        self.put_last, self.keep_word = put_last, keep_word
+        self.put_last, self.keep_word, self.grip_gate = put_last, keep_word, grip_gate
         # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
         self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin
         self._tries: dict = {}
@@ -227,6 +238,8 @@ class HighLevelRunner:
         issued = [text for who, text in turns if who == "command"]
         labels = affordable_skills(self.skills, self.cfg.scene_labels, scene[0], issued, self.affordance_threshold,
                                    self.gate_puts, holding) if self.affordances else self.skills
+        if self.grip_gate:
+            labels = gripper_allows(labels, holding)
         if self.keep_word:
             ruled = word_rules_out(turns, labels, self.domain)
             labels = [label for label in labels if label not in ruled]

@@ -178,11 +178,11 @@ class HighLevelRunner:
     VLM scores within this many nats of its own (``_in_demo_order``; None: the checkpoint meta's
     ``demo_order_margins``; 0: off). ``put_last``: a put still under way when the user spoke is read
     after their words, where p_gen writes a command under way (``put_under_way_last``). ``keep_word``: no
-    pick that the robot's own word rules out, said before or with it (``word_rules_out``). ``grip_gate``: no
-    pick while the gripper holds something, no put while it holds nothing (``gripper_allows``; in every domain,
-    where the put gate, with affordances, is bussing's only). ``home_margin``: a first home
-    needs the VLM to score it this many nats above the likeliest afforded pick, else that pick
-    (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
+    pick that the robot's own word rules out, said before or with it (``word_rules_out``).
+    ``grip_gate``: no pick while the gripper holds something, no put while it holds nothing
+    (``gripper_allows``, in every domain; the put gate, which also reads the head, is bussing's alone).
+    ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
+    pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
@@ -226,7 +226,7 @@ class HighLevelRunner:
         """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
         ``state``: the robot's joint state (World.state layout), used when the model takes it
         (HiVLMConfig.state_dim; None or not finite: decided without it); ``holding``: whether the
-        gripper holds an object (its object detection, for the put gate; None: not known).
+        gripper holds an object (its object detection, for the put gate and ``grip_gate``; None: not known).
         ``on_command(label)`` is called as soon as the command is final, before decide returns: after the
         utterance, which binds it with ``keep_word``."""
         t0 = time.perf_counter()

@@ -12,6 +12,9 @@ OVERVIEW_CAMERA = {"table_bussing": "front", "sandwich": "base", "grocery": "bas
 # farther, the lower (the grounding head's evidence row against the object's x: correlation 0.89 over
 # 30 layouts). Read by the demo-order choice of a new pick (policy.HighLevelRunner)
 DEMO_ORDER_ROWS = {"table_bussing": "bottom"}
+# The domain's task in plain words, with nothing ruled out or added: what the user's own words are
+# weighed against when the demo-order choice asks which objects those words push down (policy)
+PLAIN_TASK = {"table_bussing": "clean up the table"}
 
 
 @dataclass

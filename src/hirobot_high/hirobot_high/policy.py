@@ -20,7 +20,7 @@ import torch
 
 from hirobot_common.checkpoint import load_checkpoint
 
-from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
+from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
 from .intent import HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
@@ -169,6 +169,12 @@ def word_rules_out(turns: list, picks, domain: str) -> set:
     return left
 
 
+def plain_turns(turns: list, domain: str) -> list:
+    """``turns`` with the user's words (and the robot's answers to them) replaced by the plain task's
+    (PLAIN_TASK): what the robot has done, asked for by nobody in particular."""
+    return [["user", PLAIN_TASK[domain]]] + [list(turn) for turn in turns if turn[0] == "command"]
+
+
 class HighLevelRunner:
     """``affordances``: constrain commands to what the grounding head sees (when the checkpoint has one,
     in the domains its meta lists as ``affordance_domains``, those where the head was measured to see
@@ -182,12 +188,16 @@ class HighLevelRunner:
     ``grip_gate``: no pick while the gripper holds something, no put while it holds nothing
     (``gripper_allows``, in every domain; the put gate, which also reads the head, is bussing's alone).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
-    pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off)."""
+    pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
+    ``words_margin``: the demo-order choice also weighs the afforded picks whose score the user's words
+    push down at most this many nats more than its own command's, against the plain task's words
+    (``_in_demo_order``; None: the checkpoint meta's ``words_margins``; 0: off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
                  utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
-                 keep_word: bool = True, home_margin: float | None = None, grip_gate: bool = True):
+                 keep_word: bool = True, home_margin: float | None = None, grip_gate: bool = True,
+                 words_margin: float | None = None):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -215,6 +225,10 @@ class HighLevelRunner:
             if demo_order_margin is None else demo_order_margin
         if self.demo_order_margin and domain not in DEMO_ORDER_ROWS:
             raise ValueError(f"no demo order is known for domain {domain!r} (DEMO_ORDER_ROWS)")
+        # None: the checkpoint's choice (meta words_margins, see _in_demo_order); 0: off
+        self.words_margin = self.meta.get("words_margins", {}).get(domain, 0.0) if words_margin is None else words_margin
+        if self.words_margin and domain not in PLAIN_TASK:
+            raise ValueError(f"no plain task is known for domain {domain!r} (PLAIN_TASK)")
         self.put_last, self.keep_word, self.grip_gate = put_last, keep_word, grip_gate
         # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
         self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin
@@ -318,7 +332,7 @@ class HighLevelRunner:
                 command, scores = self._home_or_pick(trie, cache, mask)
             if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
                     and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
-                command = self._in_demo_order(image, command, trie, cache, mask, scores)
+                command = self._in_demo_order(image, command, trie, cache, mask, scores, turns, state)
             return command, tokens
 
         start_command()
@@ -356,11 +370,16 @@ class HighLevelRunner:
         best = max(picks, key=scores.get)
         return (HOME if scores[HOME] - scores[best] >= self.home_margin else best), scores
 
-    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask, scores: dict | None = None) -> str:
+    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask, scores: dict | None = None,
+                       turns: list = (), state=None) -> str:
         """Of the afforded picks the VLM scores (whole label, log-likelihood) within ``demo_order_margin``
         nats of its own ``command``, the one its demos' order takes first: the low level takes that one
         far better (README: of the farthest of several objects 0.86, of a nearer one 0.55). Where each
         object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS).
+        With ``words_margin``, also those the user's words do not push down: each pick's score on
+        ``turns`` less its score on the plain task's words (``plain_turns``), within ``words_margin`` of
+        the command's. That leaves out the VLM's own preferences, which its words do not carry (trash
+        first), and keeps out what the words rule out ("only the trash", "don't touch the bowl").
         ``scores``: whole-label scores already taken for this prefix (``_home_or_pick``'s), reused."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
         if len(picks) < 2 or command not in picks:  # nothing to choose from, or a pick the head has no entry for
@@ -368,6 +387,11 @@ class HighLevelRunner:
         if scores is None:
             scores = self._label_log_likelihoods(picks, cache, mask)
         near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]
+        if self.words_margin:
+            plain_cache, plain_mask, _ = self.prefill(image, plain_turns(turns, self.domain), state)
+            plain = self._label_log_likelihoods(picks, plain_cache, plain_mask)
+            pushed = {label: scores[label] - plain[label] for label in picks}
+            near += [label for label in picks if label not in near and pushed[label] >= pushed[command] - self.words_margin]
         with torch.no_grad():
             _, raw = self.model.see(image_tensor(image, self.cfg.image_size))
             evidence = self.model.scene_head.evidence(raw)[0]  # (G*G, K)

@@ -527,6 +527,36 @@ def test_a_new_pick_goes_to_the_object_the_demos_take_first():
         HighLevelRunner("checkpoints/high", "sandwich", demo_order_margin=1.0)
 
 
+def test_the_demo_order_weighs_every_pick_the_words_do_not_push_down():
+    """The shipped VLM in rendered held-out layouts. Under the plain task's words nothing is pushed down,
+    so the words margin weighs every afforded pick (the same choice as an unbounded demo-order margin);
+    under "only the trash, not the dishes" the dishes it pushes down stay out, where an unbounded margin
+    lets them in."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.configuration_hi_vlm import PLAIN_TASK
+    from hirobot_sim.expert import pick_label
+    from hirobot_sim.world import World
+
+    weighed = HighLevelRunner("checkpoints/high", "table_bussing", words_margin=0.5)
+    unbounded = HighLevelRunner("checkpoints/high", "table_bussing", demo_order_margin=50.0, words_margin=0.0)
+    dishes = {"weighed": 0, "unbounded": 0}
+    for seed in range(1000, 1012):
+        world = World("table_bussing", seed)
+        image, state = world.render("front"), world.state()
+        plain = [["user", PLAIN_TASK["table_bussing"]]]
+        assert weighed.decide(image, plain, state=state, holding=False).command == \
+            unbounded.decide(image, plain, state=state, holding=False).command
+        trash = {pick_label(world.layout, o.id) for o in world.layout.objects if o.kind_info.category == "trash"}
+        only_trash = [["user", "clean up only the trash, not the dishes"]]
+        for name, runner in (("weighed", weighed), ("unbounded", unbounded)):
+            dishes[name] += runner.decide(image, only_trash, state=state, holding=False).command not in trash
+        world.close()
+    assert dishes["weighed"] <= dishes["unbounded"] - 3, dishes  # measured 1 and 5 of 12 (1 with the margin off)
+    with pytest.raises(ValueError, match="no plain task"):
+        HighLevelRunner("checkpoints/high", "sandwich", words_margin=0.5)
+
+
 def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():
     """The node's history holds a command from the moment it is sent, so a put still under way when the
     user speaks sits before their words, where p_gen only ever has commands already done: the shipped

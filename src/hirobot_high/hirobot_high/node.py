@@ -56,6 +56,9 @@ class HighLevelNode(Node):
         self.declare_parameter("grip_gate", True)  # the gripper holds something: no pick; nothing: no put
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
+        # the demo-order choice also weighs picks the user's words push down at most this many nats more
+        # than the VLM's own, against the plain task's words; negative: the checkpoint's choice
+        self.declare_parameter("words_margin", -1.0)
         p = self.get_parameter
 
         def checkpoints_choice(name: str) -> float | None:  # a negative margin: the checkpoint meta's
@@ -83,7 +86,8 @@ class HighLevelNode(Node):
                                           put_last=bool(p("put_under_way_last").value),
                                           keep_word=bool(p("keep_word").value),
                                           grip_gate=bool(p("grip_gate").value),
-                                          home_margin=checkpoints_choice("home_margin"))
+                                          home_margin=checkpoints_choice("home_margin"),
+                                          words_margin=checkpoints_choice("words_margin"))
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

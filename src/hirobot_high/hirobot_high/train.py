@@ -62,6 +62,9 @@ def main(argv=None) -> int:
     ap.add_argument("--home-margin", default="", metavar="DOMAIN=NATS,...",
                     help="in these domains a first home with picks afforded needs the VLM to score it this many nats "
                          "above the likeliest of them, else that pick (policy HighLevelRunner.home_margin; default: none)")
+    ap.add_argument("--words-margin", default="", metavar="DOMAIN=NATS,...",
+                    help="in these domains the demo-order choice also weighs the picks the user's words push down at "
+                         "most this many nats more than the VLM's own (policy HighLevelRunner.words_margin; default: none)")
     ap.add_argument("--oversample", default="",
                     help="SCENARIO=K,...: each conversation of these scenario types K times (a weak scenario's weight)")
     ap.add_argument("--rollouts", nargs="*", default=[],
@@ -71,10 +74,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
-    try:
-        home_margins = {d: float(m) for d, _, m in (item.partition("=") for item in args.home_margin.split(",") if item)}
-    except ValueError:
-        ap.error(f"--home-margin {args.home_margin!r}: expected DOMAIN=NATS,...")
+    def per_domain(flag: str, value: str) -> dict:
+        try:
+            return {d: float(m) for d, _, m in (item.partition("=") for item in value.split(",") if item)}
+        except ValueError:
+            ap.error(f"{flag} {value!r}: expected DOMAIN=NATS,...")
+
+    home_margins = per_domain("--home-margin", args.home_margin)
+    words_margins = per_domain("--words-margin", args.words_margin)
 
     world, rank, device = distributed_setup()
     if args.threads:
@@ -156,7 +163,7 @@ def main(argv=None) -> int:
                                                        "put_gate_domains": [d for d in args.put_gate_domains.split(",") if d],
                                                        "demo_order_margins": {d: args.demo_order_margin for d in domains
                                                                               if args.demo_order_margin and d in DEMO_ORDER_ROWS},
-                                                       "home_margins": home_margins,
+                                                       "home_margins": home_margins, "words_margins": words_margins,
                                                        "synthetic": not args.no_synthetic, "examples": len(examples),
                                                        "rollout_decisions": n_rollout})
 

@@ -376,10 +376,11 @@ class HighLevelRunner:
         nats of its own ``command``, the one its demos' order takes first: the low level takes that one
         far better (README: of the farthest of several objects 0.86, of a nearer one 0.55). Where each
         object lies is where the grounding head sees it (its per-token evidence, DEMO_ORDER_ROWS).
-        With ``words_margin``, also those the user's words do not push down: each pick's score on
-        ``turns`` less its score on the plain task's words (``plain_turns``), within ``words_margin`` of
-        the command's. That leaves out the VLM's own preferences, which its words do not carry (trash
-        first), and keeps out what the words rule out ("only the trash", "don't touch the bowl").
+        With ``words_margin``, also those the user's words push down no more than they push ``command``
+        (each pick's score on ``turns`` less its score on the plain task's words, ``plain_turns``, within
+        ``words_margin`` of the command's): the VLM's own preferences (trash first) cancel out, and what
+        the words rule out ("don't touch the bowl") stays out. "Only the trash" it carries poorly
+        (docs/experiments.md): a dish it lets in there can be sent.
         ``scores``: whole-label scores already taken for this prefix (``_home_or_pick``'s), reused."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
         if len(picks) < 2 or command not in picks:  # nothing to choose from, or a pick the head has no entry for

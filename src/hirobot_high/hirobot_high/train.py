@@ -22,7 +22,7 @@ from hirobot_common.checkpoint import save_checkpoint, warm_start
 from hirobot_common.training import distributed_setup, train
 from hirobot_sim.scene import DOMAINS
 
-from .configuration_hi_vlm import DEMO_ORDER_ROWS, HiVLMConfig
+from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import (Conversations, build_vocab, collate, demo_conversations, domain_skills, encoder, oversample,
                    precompute_text_features, scene_labels)
 from .modeling_hi_vlm import HiVLM
@@ -74,6 +74,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
+
     def per_domain(flag: str, value: str) -> dict:
         try:
             return {d: float(m) for d, _, m in (item.partition("=") for item in value.split(",") if item)}
@@ -82,6 +83,9 @@ def main(argv=None) -> int:
 
     home_margins = per_domain("--home-margin", args.home_margin)
     words_margins = per_domain("--words-margin", args.words_margin)
+    if set(words_margins) - set(PLAIN_TASK):  # else the checkpoint would not load for that domain (policy)
+        ap.error(f"--words-margin: no plain task is known for {', '.join(sorted(set(words_margins) - set(PLAIN_TASK)))} "
+                 f"(configuration_hi_vlm.PLAIN_TASK: {', '.join(PLAIN_TASK)})")
 
     world, rank, device = distributed_setup()
     if args.threads:

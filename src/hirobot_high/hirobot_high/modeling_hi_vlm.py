@@ -106,6 +106,8 @@ class HiVLM(nn.Module):
       scene, scene_weight (B, K) float              optional grounding targets (see HiVLMConfig.scene_labels)
       state       (B, cfg.state_dim) float          optional joint state, zero-padded (HiVLMConfig.state_dim)
       state_mask  (B,) bool                         optional: False where the state is unknown
+      image_tokens (tokens, raw) of see(images)     optional, inference: one frame encoded once for several
+                                                    prefixes of it (images is then not read)
     """
 
     def __init__(self, cfg: HiVLMConfig, word_vectors: torch.Tensor | None = None):
@@ -147,7 +149,7 @@ class HiVLM(nn.Module):
 
     def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """-> tokens (B, P, D), mask (B, P) bool, the grounding head's logits (B, K) (None without a head)."""
-        img, raw = self.see(batch["images"])
+        img, raw = batch["image_tokens"] if "image_tokens" in batch else self.see(batch["images"])
         scene = None
         if self.scene_head is not None:  # what the head sees, as one more image token
             scene = self.scene_logits(raw)

@@ -247,7 +247,8 @@ class HighLevelRunner:
         sent = turns
         if self.put_last:
             turns = put_under_way_last(turns, holding)
-        cache, mask, scene = self.prefill(image, turns, state)
+        seen = self.see(image)
+        cache, mask, scene = self.prefill(image, turns, state, seen)
         t_prefill = time.perf_counter() - t0
         issued = [text for who, text in turns if who == "command"]
         labels = affordable_skills(self.skills, self.cfg.scene_labels, scene[0], issued, self.affordance_threshold,
@@ -332,7 +333,7 @@ class HighLevelRunner:
                 command, scores = self._home_or_pick(trie, cache, mask)
             if self.demo_order_margin and self.affordances and command.startswith("pick up ") and said is None \
                     and (not issued or command != issued[-1]):  # a new pick: one under way is kept, not re-ranked
-                command = self._in_demo_order(image, command, trie, cache, mask, scores, turns, state)
+                command = self._in_demo_order(seen, command, trie, cache, mask, scores, turns, state)
             return command, tokens
 
         start_command()
@@ -340,7 +341,7 @@ class HighLevelRunner:
         command, cmd_tokens = choose_command(labels, said)
         if said is None and turns is not sent:
             # the words are answered as they came: with the put last, p_gen's order says no reply is due
-            dec["cache"], dec["mask"], _ = self.prefill(image, sent, state)
+            dec["cache"], dec["mask"], _ = self.prefill(image, sent, state, seen)
             dec["token"], dec["pos"] = torch.tensor([self.index[CLS]]), 0
             for tok in [self.index[t] for t in token_ids(command)] + [sep]:
                 next_logits()
@@ -370,7 +371,7 @@ class HighLevelRunner:
         best = max(picks, key=scores.get)
         return (HOME if scores[HOME] - scores[best] >= self.home_margin else best), scores
 
-    def _in_demo_order(self, image, command: str, trie: PhraseTrie, cache, mask, scores: dict | None = None,
+    def _in_demo_order(self, seen, command: str, trie: PhraseTrie, cache, mask, scores: dict | None = None,
                        turns: list = (), state=None) -> str:
         """Of the afforded picks the VLM scores (whole label, log-likelihood) within ``demo_order_margin``
         nats of its own ``command``, the one its demos' order takes first: the low level takes that one
@@ -381,7 +382,8 @@ class HighLevelRunner:
         ``words_margin`` of the command's): the VLM's own preferences (trash first) cancel out, and what
         the words rule out ("don't touch the bowl") stays out. "Only the trash" it carries poorly
         (docs/experiments.md): a dish it lets in there can be sent.
-        ``scores``: whole-label scores already taken for this prefix (``_home_or_pick``'s), reused."""
+        ``seen``: the frame's image tokens (``see``); ``scores``: whole-label scores already taken for
+        this prefix (``_home_or_pick``'s), reused."""
         picks = [label for label in trie.labels.values() if label.startswith("pick up ") and label in self.cfg.scene_labels]
         if len(picks) < 2 or command not in picks:  # nothing to choose from, or a pick the head has no entry for
             return command
@@ -389,13 +391,12 @@ class HighLevelRunner:
             scores = self._label_log_likelihoods(picks, cache, mask)
         near = [label for label in picks if scores[label] >= scores[command] - self.demo_order_margin]
         if self.words_margin:
-            plain_cache, plain_mask, _ = self.prefill(image, plain_turns(turns, self.domain), state)
+            plain_cache, plain_mask, _ = self.prefill(None, plain_turns(turns, self.domain), state, seen)
             plain = self._label_log_likelihoods(picks, plain_cache, plain_mask)
             pushed = {label: scores[label] - plain[label] for label in picks}
             near += [label for label in picks if label not in near and pushed[label] >= pushed[command] - self.words_margin]
         with torch.no_grad():
-            _, raw = self.model.see(image_tensor(image, self.cfg.image_size))
-            evidence = self.model.scene_head.evidence(raw)[0]  # (G*G, K)
+            evidence = self.model.scene_head.evidence(seen[1])[0]  # (G*G, K)
         grid = self.cfg.image_grid
         rows = torch.arange(grid * grid, dtype=torch.float32) // grid
         row = {label: float((evidence[:, self.cfg.scene_labels.index(label)].softmax(0) * rows).sum()) for label in near}
@@ -421,10 +422,16 @@ class HighLevelRunner:
                 token = targets[:, j]
         return dict(zip(labels, total.tolist()))
 
-    def prefill(self, image, turns: list, state=None):
-        """The prefix of one decision (decide's arguments) run once: (KV cache, mask (1, P), scene (1, K))."""
+    def see(self, image) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H, W, 3) uint8 -> the model's image tokens (HiVLM.see), to share between the prefixes of one frame."""
+        with torch.no_grad():
+            return self.model.see(image_tensor(image, self.cfg.image_size))
+
+    def prefill(self, image, turns: list, state=None, image_tokens=None):
+        """The prefix of one decision (decide's arguments) run once: (KV cache, mask (1, P), scene (1, K)).
+        ``image_tokens``: ``see(image)``, when the frame has been encoded already."""
         item = encode_turns(turns, self.cfg)
-        batch = {"images": image_tensor(image, self.cfg.image_size), "ctx": item["ctx"][None],
+        batch = {"image_tokens": self.see(image) if image_tokens is None else image_tokens, "ctx": item["ctx"][None],
                  "ctx_role": item["ctx_role"][None], "ctx_age": item["ctx_age"][None],
                  "ctx_pos": item["ctx_pos"][None], "ctx_mask": torch.ones(1, len(item["ctx"]), dtype=torch.bool)}
         joints = robot_state(state, self.cfg.state_dim) if self.cfg.state_dim else None

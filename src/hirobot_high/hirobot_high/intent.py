@@ -121,6 +121,14 @@ def done_objects(layout: Layout, done: list[str]) -> set:
     return {o.id for o in layout.objects if pick_label(layout, o.id) in picked and o.id != held}
 
 
+# the picks a finish ("that's all") still leaves to do: the sandwich's top slice, the basket to the checkout
+FINISH_KEEPS = {"sandwich": "pick up one slice of bread", "grocery": BASKET_PICK}
+
+
+def kept_by_finish(layout: Layout, obj_id: str) -> bool:
+    return (BASKET_PICK if obj_id == "basket" else pick_label(layout, obj_id)) == FINISH_KEEPS.get(layout.domain)
+
+
 def apply_intent(layout: Layout, intent: dict, done: list[str], base: TaskSpec | None = None) -> tuple[TaskSpec, bool]:
     """(effective task, paused) after the intent's ops, given the commands already carried out;
     ``base``: one of choice_specs (default: the library's own)."""
@@ -140,8 +148,7 @@ def apply_intent(layout: Layout, intent: dict, done: list[str], base: TaskSpec |
             spec = add_targets(spec, layout, ids[:1] if layout.domain == "grocery" else ids)
         elif name == "finish":
             finished = done_objects(layout, done) | {held_object(layout, done)}
-            keep = {o: d for o, d in spec.targets.items()
-                    if o in finished or o == "basket" or (layout.domain == "sandwich" and layout.object(o).kind == "bread")}
+            keep = {o: d for o, d in spec.targets.items() if o in finished or kept_by_finish(layout, o)}
             spec = _with_targets(spec, layout, keep)
         elif name == "pause":
             paused = True

@@ -22,7 +22,7 @@ from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
-from .intent import HOME
+from .intent import FINISH_KEEPS, HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, STOP_REPLY, replies
 
@@ -79,6 +79,15 @@ def put_object(label: str) -> str | None:
     return m.group(1) if m else None
 
 
+def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
+    """What the gripper's object detection allows: while it holds something no pick (the hand is
+    full), while it holds nothing no put (there is nothing to put); not known (None), everything."""
+    if holding is None:
+        return labels
+    ruled = "pick up " if holding else "put "
+    return [label for label in labels if not label.startswith(ruled)]
+
+
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
                       threshold: float = 0.5, gate_puts: bool = False, holding: bool | None = None) -> list[str]:
     """The skills allowed by the grounding head's ``scene`` (K,) probabilities (still to pick) and the
@@ -97,26 +106,15 @@ def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issu
     for label in skills:
         if label in scene_labels:
             ok = label in available
-            if gripper and holding:
-                continue  # even the pick under way: it holds
         elif put_object(label) is not None:
             ok = picked is not None and picked.endswith(" " + put_object(label))
-            if gate_puts and ok and (not holding if gripper else picked in available):
+            if gate_puts and not gripper and ok and picked in available:
                 continue  # even when under way: the grasp missed, or the object fell
         else:
             ok = True
         if ok or (issued and label == issued[-1]):
             out.append(label)
-    return out
-
-
-def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
-    """What the gripper's object detection allows: while it holds something no pick (the hand is
-    full), while it holds nothing no put (there is nothing to put); not known (None), everything."""
-    if holding is None:
-        return labels
-    ruled = "pick up " if holding else "put "
-    return [label for label in labels if not label.startswith(ruled)]
+    return gripper_allows(out, holding) if gripper else out  # even the command under way
 
 
 def put_under_way_last(turns: list, holding: bool | None) -> list:
@@ -137,8 +135,6 @@ def _reply_pattern(template: str) -> re.Pattern:
 
 
 _LEAVE, _GET = _reply_pattern(LEAVE_REPLY), _reply_pattern(ALSO_REPLY)
-# the picks a finish still leaves to do, as intent's "finish" has it: the sandwich's top slice, the basket
-FINISH_KEEPS = {"sandwich": "pick up one slice of bread", "grocery": "pick up the basket"}
 
 
 def word_rules_out(turns: list, picks, domain: str) -> set:

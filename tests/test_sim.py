@@ -158,6 +158,32 @@ def test_expert_takes_the_objects_in_a_random_order_when_asked():
     assert sorted(dict.fromkeys(picks)) == sorted(planned) and list(dict.fromkeys(picks)) != planned
 
 
+
+def test_expert_starts_every_pick_from_the_start_pose_when_asked():
+    """Demos where only the first pick starts from the start pose teach a two-armed policy that the start
+    pose means the left slice of bread; the runner starts every pick there (hirobot_low.policy)."""
+    from hirobot_sim.expert import run_task
+    from hirobot_sim.scene import READY_TOLERANCE, arm_joint_dims
+
+    world = World("sandwich", 3, render=False)
+    spec = make_task(world.layout, "no:cheese")
+    start = world.state()
+    states = []
+    expert = run_task(world, spec, rng=np.random.default_rng(3), on_step=lambda a, label: states.append(world.state()),
+                      ready_before_picks=True)
+    assert score_world(spec, world).success
+    joints = [d for arm in range(2) for d in arm_joint_dims(arm)]
+    picks = [s for s in expert.segments if s.label.startswith("pick up")]
+    assert len(picks) >= 4
+    for seg in picks:  # the state a pick's first action is chosen from
+        assert np.abs(states[seg.start][joints] - start[joints]).max() < READY_TOLERANCE, seg
+    labels = [s.label for s in expert.segments]
+    for i, label in enumerate(labels[1:], 1):
+        if label.startswith("pick up"):
+            assert labels[i - 1] == "go back to home position", labels
+    plain = run_task(World("sandwich", 3, render=False), spec, rng=np.random.default_rng(3))
+    assert "go back to home position" not in [s.label for s in plain.segments][:-1]  # off: as before
+
 def test_expert_never_does_a_demo_with_the_wrist_rolled_over(monkeypatch):
     """Table bussing seed 369: solved from home, the first hover put the wrist roll at its -3.1 limit
     and the whole demo was done that way (its actions hundreds of the roll's standard deviations off

@@ -10,6 +10,8 @@ import time
 import numpy as np
 import torch
 
+from hirobot_sim.scene import READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE
+
 from .checkpoint import load_policy
 from .data import image_tensor
 
@@ -26,8 +28,6 @@ FRESH_COMMANDS = ("go to ",)
 # position" is that move: the learned policy acts only from where its demos acted.
 READY_COMMANDS = ("pick up ",)
 HOME_COMMAND = "go back to home position"
-READY_SECONDS, SETTLE_SECONDS = 1.0, 0.2  # the expert's own go-home time; then a still moment to settle
-READY_TOLERANCE = 0.05  # rad: any arm joint farther than this from the ready pose counts as away
 # A pick the policy has acted on this long under one command has missed (a grasp takes it 2-3 s, and the
 # high level then asks for the put): it starts over, from the ready pose again, as the skill evaluation
 # retries a missed pick. Kept, a missed pick mostly went on to the episode's end (closed loop, oracle
@@ -153,7 +153,7 @@ class LowLevelRunner:
     def _ready_path(self, state: np.ndarray, joints: list[int], grippers: list[int]) -> np.ndarray:
         """(T, action_dim) absolute actions: a minimum-jerk joint move from ``state`` to the ready pose with
         the grippers open, then a still moment; other action dims (base velocities) 0."""
-        n, settle = int(READY_SECONDS * CONTROL_HZ), int(SETTLE_SECONDS * CONTROL_HZ)
+        n, settle = int(READY_SECONDS * CONTROL_HZ), int(READY_SETTLE_SECONDS * CONTROL_HZ)
         tau = np.arange(1, n + 1, dtype=np.float32) / n
         s = (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)[:, None]
         rows = np.zeros((n + settle, self.cfg.action_dim), dtype=np.float32)

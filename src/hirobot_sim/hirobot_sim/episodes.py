@@ -38,9 +38,11 @@ def episode_name(domain: str, seed: int) -> str:
 
 def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str | None = None,
                    compression: str = "zstd", primitive_prob: float = 0.15, prelude=None,
-                   shuffle_order: bool = False) -> dict:
+                   shuffle_order: bool = False, ready_before_picks: bool = False) -> dict:
     """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary.
     ``shuffle_order``: the objects in a random order (seeded by ``seed``), not the plan's farthest first.
+    ``ready_before_picks``: every pick starts from the start pose, as the low level's runner starts one
+    (``run_task``).
 
     ``prelude(world, spec) -> (plan step, cutting-board stack, note)`` runs first, unrecorded (e.g. a
     policy acting for a while, for DAgger-style recovery demos); the expert records from the state it
@@ -112,7 +114,7 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
         # its own stream, so the expert's motions draw the same numbers as in the plan's order
         order_rng = np.random.default_rng([seed, 1]) if shuffle_order else None
         expert = run_task(world, spec, rng=np.random.default_rng(seed), on_step=on_step, primitive_prob=primitive_prob,
-                          start=start, stack=stack, order_rng=order_rng)
+                          start=start, stack=stack, order_rng=order_rng, ready_before_picks=ready_before_picks)
         result = score_world(spec, world)
         segments = [{"label": s.label, "start": s.start, "end": s.end} for s in expert.segments]
         summary = {"domain": domain, "seed": seed, "task": task, "success": result.success,
@@ -125,6 +127,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
             writer.custom_data["prelude"] = note
         if shuffle_order:
             writer.custom_data["shuffle_order"] = "true"
+        if ready_before_picks:
+            writer.custom_data["ready_before_picks"] = "true"
     finally:
         writer.close()
         world.close()

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .scene import ARM_JOINTS, Layout
+from .scene import ARM_JOINTS, READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, Layout
 from .tasks import TaskSpec
 from .world import CONTROL_HZ, World
 
@@ -132,6 +132,7 @@ class Expert:
         self.segments: list[Segment] = []
         self.steps = 0
         self.label = ""
+        self._ready: list | None = None  # ready_configuration, once solved
 
     # -- low-level motion -------------------------------------------------------------------
     def _emit(self, action: np.ndarray) -> None:
@@ -216,6 +217,32 @@ class Expert:
             self.reach(arm, target + [0, 0, release_height], 0.3)
             self.move_arm(arm, None, 0.25, grip=0.0)
             self.reach(arm, target + [0, 0, release_height + 0.1], 0.4)
+
+    def ready_configuration(self) -> list[np.ndarray]:
+        """Each arm's start pose (``home_configuration``: joint angles in the arm's own frame)."""
+        if self._ready is None:
+            self._ready = [home_configuration(self.w, k) for k in range(len(self.w.arms))]
+        return self._ready
+
+    def to_ready(self, label: str = "go back to home position") -> None:
+        """Every arm to its start pose in one joint-space minimum-jerk move, grippers open, then a still
+        moment: the move the low level's runner scripts before a pick (hirobot_low.policy), so that a
+        pick recorded after it starts where the runner starts one."""
+        a0 = self._current()
+        goal = a0.copy()
+        for k, q in enumerate(self.ready_configuration()):
+            off = k * (ARM_JOINTS + 1)
+            goal[off:off + ARM_JOINTS] = q
+            a0[off + ARM_JOINTS] = goal[off + ARM_JOINTS] = 0.0
+        with self.skill(label):
+            for s in _min_jerk(max(1, int(round(READY_SECONDS * CONTROL_HZ)))):
+                self._emit(a0 + s * (goal - a0))
+            self.wait(READY_SETTLE_SECONDS)
+
+    def away_from_ready(self) -> bool:
+        """Whether any arm joint is farther than READY_TOLERANCE from its start pose."""
+        return any(np.abs(self.w.data.qpos[self.w.arm_qpos[k]] - q).max() > READY_TOLERANCE
+                   for k, q in enumerate(self.ready_configuration()))
 
     def go_home(self, label: str = "go back to home position") -> None:
         with self.skill(label):
@@ -416,16 +443,23 @@ def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
 
 
 def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15,
-             start: int = 0, stop: int | None = None, stack: list | None = None, order_rng=None) -> Expert:
+             start: int = 0, stop: int | None = None, stack: list | None = None, order_rng=None,
+             ready_before_picks: bool = False) -> Expert:
     """Run the oracle plan's steps ``start``..``stop`` (default: to the end) from whatever state the
     world is in, retrying a failed grasp once. ``stack``: what is on the cutting board (updated).
-    ``order_rng``: the plan in a random order of its objects (``shuffled_plan``). Returns the expert."""
+    ``order_rng``: the plan in a random order of its objects (``shuffled_plan``). ``ready_before_picks``:
+    a pick (or its retry) that finds an arm away from the start pose is preceded by ``to_ready``, labelled
+    "go back to home position", as the low level's runner does it; else only an episode's first pick
+    starts there, and in sandwich that is always the left slice of bread. Returns the expert."""
     expert = Expert(world, rng, on_step, primitive_prob)
     stack = [] if stack is None else stack
     steps = plan(world.layout, spec)
     if order_rng is not None:
         steps = shuffled_plan(steps, order_rng)
     for step in steps[start:stop]:
-        if not run_step(expert, step, spec, stack) and step[1] == "pick":
-            run_step(expert, step, spec, stack)
+        for _ in range(2 if step[1] == "pick" else 1):
+            if ready_before_picks and step[1] == "pick" and expert.away_from_ready():
+                expert.to_ready()
+            if run_step(expert, step, spec, stack):
+                break
     return expert

@@ -17,6 +17,9 @@ from .catalog import CATALOG, COLORS, ObjectKind, kinds
 DOMAINS = ("table_bussing", "sandwich", "grocery")
 IMAGE_SIZE = 224
 ARM_JOINTS = 6
+# the move to the start pose before a pick (expert.Expert.to_ready; the low level's runner scripts the
+# same): the expert's own go-home time, then a still moment; a joint farther than the tolerance (rad) is away
+READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE = 1.0, 0.2, 0.05
 
 
 def arm_joint_dims(arm: int) -> list[int]:

@@ -33,25 +33,27 @@ def _progress(done: int, total: int, ok: int, t0: float, final: bool = False) ->
 
 
 def _generate_one(job):
-    domain, seed, out, task, shuffle_order = job
+    domain, seed, out, task, shuffle_order, ready_before_picks = job
     os.environ.setdefault("MUJOCO_GL", "egl")
     from .episodes import record_episode
     try:
-        return record_episode(domain, seed, out, task=task, shuffle_order=shuffle_order)
+        return record_episode(domain, seed, out, task=task, shuffle_order=shuffle_order,
+                              ready_before_picks=ready_before_picks)
     except Exception as exc:  # noqa: BLE001 - one bad episode must not stop the set
         return {"domain": domain, "seed": seed, "success": False, "error": f"{type(exc).__name__}: {exc}"}
 
 
 def generate(domain: str, n: int, out: str, workers: int = 2, first_seed: int = 0, task: str | None = None,
-             shuffle_order: bool = False) -> list:
+             shuffle_order: bool = False, ready_before_picks: bool = False) -> list:
     """Generate episodes first_seed .. first_seed+n-1, skipping those already complete (resume).
-    ``shuffle_order``: each demo takes its objects in a random order (record_episode)."""
+    ``shuffle_order``: each demo takes its objects in a random order; ``ready_before_picks``: each pick
+    starts from the start pose (record_episode)."""
     from .episodes import episode_name
 
     out_dir = pathlib.Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = range(first_seed, first_seed + n)
-    todo = [(domain, s, str(out_dir), task, shuffle_order) for s in seeds if not (out_dir / episode_name(domain, s) / "metadata.yaml").is_file()]
+    todo = [(domain, s, str(out_dir), task, shuffle_order, ready_before_picks) for s in seeds if not (out_dir / episode_name(domain, s) / "metadata.yaml").is_file()]
     if len(todo) < n:
         print(f"resuming: {n - len(todo)} of {n} episodes already in {out_dir}", file=sys.stderr)
     results, ok, t0 = [], 0, time.monotonic()
@@ -129,6 +131,9 @@ def main(argv=None) -> int:
     g.add_argument("--shuffle-order", action="store_true",
                    help="the objects in a random order per episode, not the plan's farthest first (keep such "
                         "demos in their own folder: a resume does not tell them apart)")
+    g.add_argument("--ready-before-picks", action="store_true",
+                   help="every pick starts from the start pose, reached by a scripted joint move (labelled "
+                        "'go back to home position'), as the low level's runner starts one (own folder too)")
     r = sub.add_parser("render", help="render an episode to MP4 with the skill label overlaid")
     r.add_argument("episode")
     r.add_argument("--out", required=True)
@@ -136,7 +141,8 @@ def main(argv=None) -> int:
     s.add_argument("--out", default="docs/img")
     args = ap.parse_args(argv)
     if args.cmd == "generate":
-        results = generate(args.domain, args.n, args.out, args.workers, args.first_seed, args.task, args.shuffle_order)
+        results = generate(args.domain, args.n, args.out, args.workers, args.first_seed, args.task, args.shuffle_order,
+                           args.ready_before_picks)
         errors = [r for r in results if "error" in r]
         for r in errors[:5]:
             print(f"seed {r['seed']}: {r['error']}", file=sys.stderr)

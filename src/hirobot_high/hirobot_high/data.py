@@ -21,6 +21,7 @@ from hirobot_sim.scene import gripper_dims, sample_layout
 from hirobot_sim.tasks import TASKS, make_task
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA, HiVLMConfig
+from .intent import HOME
 from .modeling_hi_vlm import CLS, PAD, ROLES, SEP
 from .pgen import FAILED_ATTEMPT_SHARE, SCENARIOS, Example, Generator, failed_attempt
 
@@ -180,14 +181,17 @@ def done_step(ep: Episode, seg: dict, step: tuple, layout) -> int | None:
 
 def planned_segments(ep: Episode):
     """(layout, segment, commands done before it, its plan step) for each skill segment of a demo that
-    its task's plan holds; injected corrective primitives are not high-level decisions and are left out."""
+    its task's plan holds; injected corrective primitives are not high-level decisions and are left out,
+    nor are the moves to the start pose before picks (``--ready-before-picks``: homes before the last)."""
     layout = sample_layout(ep.domain, ep.seed)
     steps = {step[0]: step for step in plan(layout, ep.task)}
+    planned = [seg for seg in ep.segments if seg["label"] in steps]
     done = []
-    for seg in ep.segments:
-        if seg["label"] in steps:
-            yield layout, seg, list(done), steps[seg["label"]]
-            done.append(seg["label"])
+    for i, seg in enumerate(planned):
+        if seg["label"] == HOME and i + 1 < len(planned):
+            continue
+        yield layout, seg, list(done), steps[seg["label"]]
+        done.append(seg["label"])
 
 
 def moments(ep: Episode, rng: random.Random, per_segment: int = 2):

@@ -252,3 +252,20 @@ def test_oversampling_repeats_one_scenario_and_refuses_a_bad_spec():
     for bad in ("negative=2", "negative_task", "negative_task=0", "negative_task=x"):
         with pytest.raises(ValueError, match="SCENARIO=K"):
             oversample(examples, bad)
+
+
+def test_moves_to_the_start_pose_before_picks_are_not_decisions(tmp_path):
+    """A demo recorded with --ready-before-picks has a "go back to home position" segment before every
+    pick but the first; the high level's data reads the plan's own steps from it, the final home once."""
+    from hirobot_high.data import planned_segments
+    from hirobot_sim.episodes import DemoDataset, record_episode
+    from hirobot_sim.expert import plan
+
+    assert record_episode("sandwich", 3, tmp_path, primitive_prob=0.0, ready_before_picks=True)["success"]
+    ep = DemoDataset(tmp_path).episode(0)
+    labels = [seg["label"] for seg in ep.segments]
+    assert labels.count("go back to home position") > 2
+    read = [(seg["label"], done) for _, seg, done, _ in planned_segments(ep)]
+    steps = [step[0] for step in plan(sample_layout("sandwich", 3), ep.task)]
+    assert [label for label, _ in read] == steps
+    assert all(done == steps[:i] for i, (_, done) in enumerate(read))

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.scene import READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE
+from hirobot_sim.scene import READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, min_jerk
 
 from .checkpoint import load_policy
 from .data import image_tensor
@@ -154,8 +154,7 @@ class LowLevelRunner:
         """(T, action_dim) absolute actions: a minimum-jerk joint move from ``state`` to the ready pose with
         the grippers open, then a still moment; other action dims (base velocities) 0."""
         n, settle = int(READY_SECONDS * CONTROL_HZ), int(READY_SETTLE_SECONDS * CONTROL_HZ)
-        tau = np.arange(1, n + 1, dtype=np.float32) / n
-        s = (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)[:, None]
+        s = min_jerk(n, np.float32)[:, None]
         rows = np.zeros((n + settle, self.cfg.action_dim), dtype=np.float32)
         rows[:n, joints] = state[joints] + s * (self.ready[joints] - state[joints])
         rows[n:, joints] = self.ready[joints]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .scene import ARM_JOINTS, READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, Layout
+from .scene import ARM_JOINTS, READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, Layout, min_jerk
 from .tasks import TaskSpec
 from .world import CONTROL_HZ, World
 
@@ -108,11 +108,6 @@ def home_configuration(world: World, arm: int) -> np.ndarray:
     return solve_ik(world, arm, home_target(world, arm), yaw=yaw, seed=CANONICAL_SEED)
 
 
-def _min_jerk(n: int) -> np.ndarray:
-    s = np.linspace(0.0, 1.0, n + 1)[1:]
-    return 10 * s**3 - 15 * s**4 + 6 * s**5
-
-
 @dataclass
 class Segment:
     label: str
@@ -149,7 +144,7 @@ class Expert:
         off = arm * (ARM_JOINTS + 1)
         q0 = a0[off:off + ARM_JOINTS].copy()
         n = max(1, int(round(seconds * CONTROL_HZ)))
-        for s in _min_jerk(n):
+        for s in min_jerk(n):
             a = a0.copy()
             if q_goal is not None:
                 a[off:off + ARM_JOINTS] = q0 + s * (q_goal - q0)
@@ -235,7 +230,7 @@ class Expert:
             goal[off:off + ARM_JOINTS] = q
             a0[off + ARM_JOINTS] = goal[off + ARM_JOINTS] = 0.0
         with self.skill(label):
-            for s in _min_jerk(max(1, int(round(READY_SECONDS * CONTROL_HZ)))):
+            for s in min_jerk(max(1, int(round(READY_SECONDS * CONTROL_HZ)))):
                 self._emit(a0 + s * (goal - a0))
             self.wait(READY_SETTLE_SECONDS)
 

@@ -22,6 +22,13 @@ ARM_JOINTS = 6
 READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE = 1.0, 0.2, 0.05
 
 
+def min_jerk(n: int, dtype=np.float64) -> np.ndarray:
+    """(n,) the minimum-jerk progress 0 -> 1 at steps 1..n: the expert's joint moves and the runner's
+    scripted move to the start pose both use it, so a recorded move and a scripted one match."""
+    tau = np.arange(1, n + 1, dtype=dtype) / n
+    return 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+
+
 def arm_joint_dims(arm: int) -> list[int]:
     """Where arm ``arm``'s joints sit in a joint state or action (World.state's layout: per arm its
     joints, then its gripper; the mobile base after the arms)."""

@@ -555,6 +555,9 @@ def test_the_demo_order_weighs_every_pick_the_words_do_not_push_down():
     assert dishes["weighed"] <= dishes["unbounded"] - 3, dishes  # measured 1 and 5 of 12 (1 with the margin off)
     with pytest.raises(ValueError, match="no plain task"):
         HighLevelRunner("checkpoints/high", "sandwich", words_margin=0.5)
+    with pytest.raises(ValueError, match="demo_order_margin 0 turns off"):
+        HighLevelRunner("checkpoints/high", "table_bussing", demo_order_margin=0.0, words_margin=0.5)
+    assert HighLevelRunner("checkpoints/high", "table_bussing", demo_order_margin=0.0).words_margin == 0.0
 
 
 def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():

@@ -187,7 +187,8 @@ class HighLevelRunner:
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
     ``words_margin``: the demo-order choice also weighs the afforded picks whose score the user's words
     push down at most this many nats more than its own command's, against the plain task's words
-    (``_in_demo_order``; None: the checkpoint meta's ``words_margins``; 0: off)."""
+    (``_in_demo_order``; None: the checkpoint meta's ``words_margins``; 0: off; off, too, with the
+    demo-order choice off)."""
 
     def __init__(self, checkpoint, domain: str, threads: int = 1, affordances: bool = True,
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
@@ -225,6 +226,10 @@ class HighLevelRunner:
         self.words_margin = self.meta.get("words_margins", {}).get(domain, 0.0) if words_margin is None else words_margin
         if self.words_margin and domain not in PLAIN_TASK:
             raise ValueError(f"no plain task is known for domain {domain!r} (PLAIN_TASK)")
+        if self.words_margin and not self.demo_order_margin:  # it only widens the demo-order choice
+            if words_margin:
+                raise ValueError(f"words_margin {words_margin} needs the demo-order choice, which demo_order_margin 0 turns off")
+            self.words_margin = 0.0  # the checkpoint's, with that choice off here
         self.put_last, self.keep_word, self.grip_gate = put_last, keep_word, grip_gate
         # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
         self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin

@@ -119,7 +119,7 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
     blind = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "4", "--no-gripper-feedback",
                         "--scenarios", "pause_continue", "--methods", "hi_robot", "--workers", "1", "--out", str(out))
     assert blind.returncode == 2 and "gripper_feedback" in blind.stderr, blind.stderr[-2000:]
-    # and its simulated seconds: resumed with the domain's default episode length, it is refused too
+    # and its simulated seconds: resumed with the default episode length, it is refused too
     assert rows["oracle"]["seconds"] == 4.0
     longer = run_hirobot("eval", "--domains", "table_bussing", "--episodes", "1", "--scenarios", "pause_continue",
                          "--methods", "oracle", "--workers", "1", "--out", str(out))

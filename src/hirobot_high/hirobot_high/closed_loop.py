@@ -51,9 +51,10 @@ METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "flat_synth", "hi_robot_no
 FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words go to the low level
 HIGH_PERIOD_S = 1.0
 CHUNK_EVERY = 5           # control steps per low-level chunk (0.1 s: the node's 10 Hz)
-# simulated seconds per episode: the expert itself takes a median 29 / 39 s for the sandwich scenarios'
-# tasks with its ready moves (9 s a bussing task, 21-27 s grocery's), and each missed pick's retry 5 s more
-EPISODE_SECONDS = {"table_bussing": 45.0, "sandwich": 90.0, "grocery": 45.0}
+# simulated seconds per episode, every domain. Sandwich's tasks take the expert itself 29-39 s, but 90 s
+# episodes there measured no more task progress on the same low level (oracle -0.015 +- 0.057, Hi Robot
+# +0.007 +- 0.060): what holds it up is an object the low level keeps missing, not the time
+EPISODE_SECONDS = 45.0
 ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
 HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"}  # method -> name in checkpoints/
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
@@ -226,15 +227,14 @@ def holding(world) -> bool | None:
     return bool(world.grasping().any()) if _robot["gripper_feedback"] else None
 
 
-def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float | None = None,
+def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_seconds: float = EPISODE_SECONDS,
                 failures_dir: str | None = None, scenario: dict | None = None, on_decision=None) -> dict:
     """One episode; with ``failures_dir`` the overview frame of its first wrong command is saved there.
     The low level's noise is seeded by the episode's seed, so a rerun repeats it.
     ``scenario``: run this one instead of the named one; an event's words may be a callable
     ``(done, intent, turns) -> (words, ops) | None``, drawn when the event is due (rollouts.py).
     ``on_decision(image, state, turns, intent, done, acceptable, decision, triggered)``: called at every
-    high-level decision, with the turns it saw. ``max_seconds``: None: the domain's EPISODE_SECONDS."""
-    max_seconds = EPISODE_SECONDS[domain] if max_seconds is None else max_seconds
+    high-level decision, with the turns it saw."""
     world = World(domain, seed)
     layout = world.layout
     if scenario is None:
@@ -419,9 +419,7 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--episodes", type=int, default=20, help="held-out seeds per scenario (1000, 1001, ...)")
     ap.add_argument("--scenarios", default="", help="only these scenario names (comma-separated)")
-    ap.add_argument("--seconds", type=float, default=None,
-                    help="simulated seconds per episode (default per domain: "
-                         + ", ".join(f"{d} {s:g}" for d, s in EPISODE_SECONDS.items()) + ")")
+    ap.add_argument("--seconds", type=float, default=EPISODE_SECONDS, help="simulated seconds per episode")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="eval/results.jsonl")
     ap.add_argument("--pick-retry", type=float, default=None, metavar="SECONDS",
@@ -459,11 +457,10 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and that_low != this_low:
             ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")
-        seconds = EPISODE_SECONDS[r["domain"]] if args.seconds is None else args.seconds
         if r["domain"] in args.domains.split(",") and r["method"] in args.methods.split(",") \
-                and r.get("seconds", 45.0) != seconds:  # 45 before the field
+                and r.get("seconds", 45.0) != args.seconds:  # 45 before the field
             ap.error(f"{out} holds {r['domain']} {r['method']} episodes of {r.get('seconds', 45.0):g} simulated "
-                     f"seconds, not {seconds:g}: give this run another --out")
+                     f"seconds, not {args.seconds:g}: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []
     for domain in args.domains.split(","):

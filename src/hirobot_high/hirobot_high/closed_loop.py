@@ -457,9 +457,10 @@ def main(argv=None) -> int:
         if r["method"] in args.methods.split(",") and that_low != this_low:
             ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")
+        that_seconds = r.get("seconds", 45.0)  # rows from before the field ran 45 s
         if r["domain"] in args.domains.split(",") and r["method"] in args.methods.split(",") \
-                and r.get("seconds", 45.0) != args.seconds:  # 45 before the field
-            ap.error(f"{out} holds {r['domain']} {r['method']} episodes of {r.get('seconds', 45.0):g} simulated "
+                and that_seconds != args.seconds:
+            ap.error(f"{out} holds {r['domain']} {r['method']} episodes of {that_seconds:g} simulated "
                      f"seconds, not {args.seconds:g}: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
     jobs = []

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.scene import READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, min_jerk
+from hirobot_sim.scene import READY_SETTLE_SECONDS, READY_TOLERANCE, ready_move
 
 from .checkpoint import load_policy
 from .data import image_tensor
@@ -123,20 +123,18 @@ class LowLevelRunner:
         self._last = (command, actions)
         return actions, time.perf_counter() - t0
 
-    def _arm_dims(self) -> tuple[list[int], list[int]]:
-        """Arm joint dims and gripper dims of the action (per arm: its joints, then its gripper)."""
-        joints = sorted(self.cfg.relative_action_dims)
-        grippers = [d + 1 for d in joints if d + 1 not in joints]
-        return joints, grippers
+    def _joint_dims(self) -> list[int]:
+        """The arm joint dims of the action (per arm its joints, then its gripper)."""
+        return sorted(self.cfg.relative_action_dims)
 
     def _scripted(self, state: np.ndarray, command: str, new_command: bool, executed: int | None):
         """(the next chunk of the scripted move to the ready pose or None when the policy acts, whether the
         move has just ended)."""
-        joints, grippers = self._arm_dims()
+        joints = self._joint_dims()
         if new_command:
             away = np.abs(state[joints] - self.ready[joints]).max() > READY_TOLERANCE
             wants = command == HOME_COMMAND or (command.startswith(READY_COMMANDS) and away)
-            self._move = [command, self._ready_path(state, joints, grippers), 0] if wants else None
+            self._move = [command, self._ready_path(state, joints), 0] if wants else None
         elif self._move is not None and executed is not None:
             self._move[2] += executed
         if self._move is None:
@@ -150,13 +148,11 @@ class LowLevelRunner:
         pad = np.repeat(rows[-1:], max(0, self.cfg.horizon - len(rows)), axis=0)
         return np.concatenate([rows, pad])[: self.cfg.horizon], False
 
-    def _ready_path(self, state: np.ndarray, joints: list[int], grippers: list[int]) -> np.ndarray:
+    def _ready_path(self, state: np.ndarray, joints: list[int]) -> np.ndarray:
         """(T, action_dim) absolute actions: a minimum-jerk joint move from ``state`` to the ready pose with
         the grippers open, then a still moment; other action dims (base velocities) 0."""
-        n, settle = int(READY_SECONDS * CONTROL_HZ), int(READY_SETTLE_SECONDS * CONTROL_HZ)
-        s = min_jerk(n, np.float32)[:, None]
-        rows = np.zeros((n + settle, self.cfg.action_dim), dtype=np.float32)
-        rows[:n, joints] = state[joints] + s * (self.ready[joints] - state[joints])
-        rows[n:, joints] = self.ready[joints]
-        rows[:, grippers] = 0.0
-        return rows
+        start = np.zeros(self.cfg.action_dim, dtype=np.float32)  # grippers open, base still
+        goal = start.copy()
+        start[joints], goal[joints] = state[joints], self.ready[joints]
+        settle = np.repeat(goal[None], int(READY_SETTLE_SECONDS * CONTROL_HZ), axis=0)
+        return np.concatenate([ready_move(start, goal, CONTROL_HZ), settle])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .scene import ARM_JOINTS, READY_SECONDS, READY_SETTLE_SECONDS, READY_TOLERANCE, Layout, min_jerk
+from .scene import ARM_JOINTS, READY_SETTLE_SECONDS, READY_TOLERANCE, Layout, min_jerk, ready_move
 from .tasks import TaskSpec
 from .world import CONTROL_HZ, World
 
@@ -230,8 +230,8 @@ class Expert:
             goal[off:off + ARM_JOINTS] = q
             a0[off + ARM_JOINTS] = goal[off + ARM_JOINTS] = 0.0
         with self.skill(label):
-            for s in min_jerk(max(1, int(round(READY_SECONDS * CONTROL_HZ)))):
-                self._emit(a0 + s * (goal - a0))
+            for a in ready_move(a0, goal, CONTROL_HZ):
+                self._emit(a)
             self.wait(READY_SETTLE_SECONDS)
 
     def away_from_ready(self) -> bool:

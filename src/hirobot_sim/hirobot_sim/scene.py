@@ -29,6 +29,14 @@ def min_jerk(n: int, dtype=np.float64) -> np.ndarray:
     return 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
 
 
+def ready_move(start: np.ndarray, goal: np.ndarray, control_hz: int) -> np.ndarray:
+    """(n, D) the move to the start pose before a pick, in ``start``'s dtype: minimum-jerk steps from
+    ``start`` to ``goal`` (both (D,)) over READY_SECONDS. The expert records it (Expert.to_ready) and the
+    low level's runner scripts it, both from here, so a recorded move and a scripted one are the same rows."""
+    s = min_jerk(max(1, round(READY_SECONDS * control_hz)), start.dtype)[:, None]
+    return start + s * (goal - start)
+
+
 def arm_joint_dims(arm: int) -> list[int]:
     """Where arm ``arm``'s joints sit in a joint state or action (World.state's layout: per arm its
     joints, then its gripper; the mobile base after the arms)."""

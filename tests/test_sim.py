@@ -223,7 +223,9 @@ def test_episode_round_trip_and_cache(tmp_path):
         assert set(ep.labels[seg["start"]:seg["end"]]) == {seg["label"]}
     ds = DemoDataset(tmp_path)
     first, again = ds.episode(0), ds.episode(0)
-    assert list(ds.cache_dir.glob("*.npz")) and np.array_equal(first.action, again.action)
+    cached = list(ds.cache_dir.glob("*.npz"))
+    assert cached and np.array_equal(first.action, again.action)
+    assert cached[0].stat().st_size < sum(v.nbytes for v in ep.images.values()) / 4  # compressed
     assert np.array_equal(first.images["wrist"], ep.images["wrist"]) and again.labels == ep.labels
     # a truncated episode is refused, not half-loaded
     mcap = next((tmp_path / "table_bussing_00003").glob("*.mcap"))

@@ -29,7 +29,7 @@ STEP_NS = 10**9 // CONTROL_HZ
 IMAGE_EVERY = 5                 # 50 Hz control, 10 Hz cameras
 STATUS_EVERY = 25
 EXPERT_ACTION = "/hirobot/expert_action"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: compressed (sim frames shrink 15x, read as fast: 318 sandwich demos were 40 GB)
 
 
 def episode_name(domain: str, seed: int) -> str:
@@ -237,8 +237,8 @@ class DemoDataset:
         # several processes (DDP ranks) may build the same cache at once: each writes its own file and
         # the last rename wins; both are identical
         tmp = self.cache_dir / f".{key}.{os.getpid()}.tmp.npz"
-        np.savez(tmp, meta=json.dumps(meta), image_steps=ep.image_steps, state=ep.state, action=ep.action,
-                 **{f"img_{c}": v for c, v in ep.images.items()})
+        np.savez_compressed(tmp, meta=json.dumps(meta), image_steps=ep.image_steps, state=ep.state, action=ep.action,
+                            **{f"img_{c}": v for c, v in ep.images.items()})
         os.replace(tmp, cached)
         return ep
 

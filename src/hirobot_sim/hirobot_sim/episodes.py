@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ STEP_NS = 10**9 // CONTROL_HZ
 IMAGE_EVERY = 5                 # 50 Hz control, 10 Hz cameras
 STATUS_EVERY = 25
 EXPERT_ACTION = "/hirobot/expert_action"
-CACHE_VERSION = 2  # 2: compressed (sim frames shrink 15x, read as fast: 318 sandwich demos were 40 GB)
+CACHE_VERSION = 2  # 2: compressed (_save_npz)
 
 
 def episode_name(domain: str, seed: int) -> str:
@@ -197,6 +198,16 @@ def load_episode(path: str | os.PathLike) -> Episode:
         state=np.stack(states), action=np.stack(actions), labels=labels, segments=json.loads(meta["segments"]))
 
 
+def _save_npz(path: pathlib.Path, **arrays: np.ndarray) -> None:
+    """np.savez, deflated at level 1: a sandwich demo's frames shrink 152 -> 14 MB and read as fast as
+    uncompressed (0.4 s against 0.3 s; from the MCAP 0.9 s), and write in 0.6 s where np.savez_compressed's
+    default level takes 1.9 s (318 sandwich demos cached uncompressed filled 40 GB)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, array in arrays.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+
+
 class DemoDataset:
     """A folder of episode bags. ``episode(i)`` loads one, through an .npz cache beside the bags
     (rebuilt when the bag changes), so training iterates without decoding MCAP again."""
@@ -237,8 +248,8 @@ class DemoDataset:
         # several processes (DDP ranks) may build the same cache at once: each writes its own file and
         # the last rename wins; both are identical
         tmp = self.cache_dir / f".{key}.{os.getpid()}.tmp.npz"
-        np.savez_compressed(tmp, meta=json.dumps(meta), image_steps=ep.image_steps, state=ep.state, action=ep.action,
-                            **{f"img_{c}": v for c, v in ep.images.items()})
+        _save_npz(tmp, meta=np.asarray(json.dumps(meta)), image_steps=ep.image_steps, state=ep.state, action=ep.action,
+                  **{f"img_{c}": v for c, v in ep.images.items()})
         os.replace(tmp, cached)
         return ep
 

@@ -29,13 +29,20 @@ def received(path: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
+def _status(pid: int) -> str:
+    try:
+        return psutil.Process(pid).status()
+    except psutil.NoSuchProcess:
+        return "gone"
+
+
 def wait_until(predicate, timeout=10.0, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
             return
         time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
 
 
 # --- talking to the robot --------------------------------------------------------------------------
@@ -280,7 +287,14 @@ def test_children_end_when_the_launcher_is_killed(spawn, tmp_path):
     launch.wait_for(r"\[console\] .*listening")
     pid = started_pids(launch.text())["console"][0]
     launch.popen.send_signal(signal.SIGKILL)  # no chance to clean up: the children must still go
-    wait_until(lambda: not psutil.pid_exists(pid), timeout=10, what="orphaned console to exit")
+
+    def exited() -> bool:  # a zombie has exited: reaping it is up to whoever adopted it
+        try:
+            return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return True
+
+    wait_until(exited, timeout=10, what=lambda: f"orphaned console {pid} to exit (it is {_status(pid)})")
 
 
 def test_launch_rejects_bad_graphs(tmp_path):

@@ -184,6 +184,30 @@ def test_expert_starts_every_pick_from_the_start_pose_when_asked():
     plain = run_task(World("sandwich", 3, render=False), spec, rng=np.random.default_rng(3))
     assert "go back to home position" not in [s.label for s in plain.segments][:-1]  # off: as before
 
+def test_expert_drives_with_noise_and_records_the_way_back():
+    """The grocery policy turns past the table's heading and never comes back: no demo shows it. With
+    drive noise (DART) the base overshoots and the expert's recorded commands bring it back; the noise
+    itself is executed, not recorded."""
+    from hirobot_sim.expert import run_task
+
+    def drive(noise):
+        world = World("grocery", 5, render=False)
+        spec = make_task(world.layout, tasks_for(world.layout)[0])
+        rows = []
+        run_task(world, spec, rng=np.random.default_rng(5), ready_before_picks=True, drive_noise=noise,
+                 noise_rng=np.random.default_rng([5, 2]),
+                 on_step=lambda a, label: rows.append((abs(world.base_pose()[2]), a[-1], label)))
+        assert score_world(spec, world).success, noise
+        return rows
+
+    clean, noisy = drive(0.0), drive(0.5)
+    assert max(yaw for yaw, *_ in clean) < np.pi + 0.01  # the clean turn stops at the table's heading
+    past = [yaw for yaw, _, label in noisy if label == "go to the table" and yaw > np.pi + 0.2]
+    assert past, "no overshoot to learn from"
+    assert max(abs(turn) for _, turn, _ in noisy) <= 1.5  # the expert's own limit: the noise was not recorded
+    assert [r[1:] for r in drive(0.5)] == [r[1:] for r in noisy]  # seeded
+
+
 def test_expert_never_does_a_demo_with_the_wrist_rolled_over(monkeypatch):
     """Table bussing seed 369: solved from home, the first hover put the wrist roll at its -3.1 limit
     and the whole demo was done that way (its actions hundreds of the roll's standard deviations off

@@ -27,6 +27,9 @@ class IKError(RuntimeError):
 
 CANONICAL_SEED = np.array([0.0, -1.0, 2.0, 0.6, 0.0, 0.0])  # elbow up, wrist unrolled: where home is solved from
 WRIST_ROLL = 4  # j5, about the forearm's x axis
+# DART drive noise (Expert(drive_noise=)): its correlation time. Only the turn rate is perturbed: noise on
+# the forward speed too (0.2 m/s per rad/s) left the base circling its goal, spinning 2.5 turns
+DRIVE_NOISE_SECONDS = 0.5
 
 
 def solve_ik(world: World, arm: int, target: np.ndarray, yaw: float | None = None,
@@ -119,21 +122,29 @@ class Expert:
     """Drives a World through skills, recording (action, skill) per control step via ``on_step``."""
 
     def __init__(self, world: World, rng: np.random.Generator | None = None, on_step=None,
-                 primitive_prob: float = 0.15):
+                 primitive_prob: float = 0.15, drive_noise: float = 0.0, noise_rng: np.random.Generator | None = None):
+        """``drive_noise``: the base executes its drive commands with this much correlated turn-rate noise
+        (std, rad/s) while the clean commands are recorded (DART): the demos then show the way back from a
+        heading the base overshot."""
         self.w = world
         self.rng = rng or np.random.default_rng(0)
         self.on_step = on_step
         self.primitive_prob = primitive_prob
+        if drive_noise < 0:
+            raise ValueError(f"drive_noise must be 0 (off) or more, not {drive_noise}")
+        self.drive_noise = drive_noise
+        self.noise_rng = noise_rng or np.random.default_rng(1)
         self.segments: list[Segment] = []
         self.steps = 0
         self.label = ""
         self._ready: list | None = None  # ready_configuration, once solved
 
     # -- low-level motion -------------------------------------------------------------------
-    def _emit(self, action: np.ndarray) -> None:
+    def _emit(self, action: np.ndarray, executed: np.ndarray | None = None) -> None:
+        """Record ``action`` and step the world with it, or with ``executed`` where that is given."""
         if self.on_step is not None:
             self.on_step(action, self.label)
-        self.w.step(action)
+        self.w.step(action if executed is None else executed)
         self.steps += 1
 
     def _current(self) -> np.ndarray:
@@ -271,6 +282,9 @@ class Expert:
     # -- base ------------------------------------------------------------------------------
     def drive_to(self, goal_xy, goal_yaw: float, label: str) -> None:
         """Turn toward the goal, drive to it, turn to the final heading (nonholonomic base)."""
+        noise = 0.0  # executed minus recorded turn rate: an Ornstein-Uhlenbeck process
+        keep = np.exp(-1.0 / (CONTROL_HZ * DRIVE_NOISE_SECONDS))
+        scale = self.drive_noise * np.sqrt(1 - keep ** 2)
         with self.skill(label):
             for phase in ("turn", "drive", "face"):
                 for _ in range(int(6 * CONTROL_HZ)):
@@ -293,7 +307,12 @@ class Expert:
                         break
                     a = self._current()
                     a[-2:] = [v, np.clip(3.0 * err, -1.5, 1.5)]
-                    self._emit(a)
+                    executed = None
+                    if self.drive_noise:
+                        noise = keep * noise + scale * self.noise_rng.standard_normal()
+                        executed = a.copy()
+                        executed[-1] += noise
+                    self._emit(a, executed)
             self.wait(0.1)
 
 
@@ -439,14 +458,15 @@ def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
 
 def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15,
              start: int = 0, stop: int | None = None, stack: list | None = None, order_rng=None,
-             ready_before_picks: bool = False) -> Expert:
+             ready_before_picks: bool = False, drive_noise: float = 0.0, noise_rng=None) -> Expert:
     """Run the oracle plan's steps ``start``..``stop`` (default: to the end) from whatever state the
     world is in, retrying a failed grasp once. ``stack``: what is on the cutting board (updated).
     ``order_rng``: the plan in a random order of its objects (``shuffled_plan``). ``ready_before_picks``:
     a pick (or its retry) that finds an arm away from the start pose is preceded by ``to_ready``, labelled
     "go back to home position", as the low level's runner does it; else only an episode's first pick
-    starts there, and in sandwich that is always the left slice of bread. Returns the expert."""
-    expert = Expert(world, rng, on_step, primitive_prob)
+    starts there, and in sandwich that is always the left slice of bread. ``drive_noise``, ``noise_rng``:
+    the base's drives executed noisily (Expert). Returns the expert."""
+    expert = Expert(world, rng, on_step, primitive_prob, drive_noise, noise_rng)
     stack = [] if stack is None else stack
     steps = plan(world.layout, spec)
     if order_rng is not None:

@@ -61,6 +61,9 @@ def test_a_demo_whose_actions_lie_far_off_the_rest_is_named(demos):
     data.actions[1][40:120, 4] -= 3.1  # the wrist roll of the second demo rolled over for a while
     flagged = data.outliers(stats["action_mean"], stats["action_std"])
     assert [seed for seed, _ in flagged] == [eps[1].seed] and flagged[0][1] > 50
+    n, own = len(data), sum(e == 1 for e, _ in data.index)
+    assert data.leave_out([eps[1].seed]) == own > 0 and len(data) == n - own
+    assert {e for e, _ in data.index} == set(range(len(eps))) - {1}  # what a batch can draw
 
 
 def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(demos):

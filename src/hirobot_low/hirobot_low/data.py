@@ -140,6 +140,13 @@ class ChunkSamples(torch.utils.data.Dataset):
                 out.append((self.seeds[e], round(z)))
         return out
 
+    def leave_out(self, seeds) -> int:
+        """Draw no sample from the episodes of these layouts (``outliers``' seeds); returns how many
+        samples that leaves out."""
+        seeds, before = set(seeds), len(self.index)
+        self.index = [(e, k) for e, k in self.index if self.seeds[e] not in seeds]
+        return before - len(self.index)
+
     def command_text(self, e: int, k: int) -> str:
         """The command of step k: its skill label or, in ``words_share`` of the samples, user words."""
         if self.words_share and self.rng.random() < self.words_share:

@@ -95,6 +95,9 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
                     help="also N grounding-only samples: training layouts with the arms posed as in other demo "
                          "moments (data.PosedGroundingSamples); 0: none")
     ap.add_argument("--posed-share", type=float, default=0.25, help="their share of the samples drawn")
+    ap.add_argument("--skip-outliers", action="store_true",
+                    help="draw no sample from a demo whose actions lie over 50 standard deviations from the mean "
+                         "(named in a warning either way; the normalization stays the one it was judged by)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch default)")
     args = ap.parse_args(argv)
@@ -136,17 +139,23 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
     if args.init and not (out / "train_state.pt").is_file():
         new = init_from(model, cfg, args.init, args.domain)
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
-    if rank == 0:  # under the normalization trained with, the init's where it has one
-        for seed, z in data.outliers(model.action_mean.numpy(), model.action_std.numpy()):
+    # under the normalization trained with, the init's where it has one (every rank finds the same)
+    outliers = data.outliers(model.action_mean.numpy(), model.action_std.numpy())
+    if rank == 0:
+        for seed, z in outliers:
             print(f"warning: the {args.domain} episode of seed {seed} has actions {z} standard deviations from the "
-                  "mean: a broken demo? (its samples would dominate the loss of every batch they are in)", file=sys.stderr)
+                  "mean: a broken demo? (its samples would dominate the loss of every batch they are in)"
+                  + ("; left out" if args.skip_outliers else "; --skip-outliers leaves it out"), file=sys.stderr)
+    if args.skip_outliers and outliers:
+        data.leave_out(seed for seed, _ in outliers)
     if args.posed_grounding:
         posed = PosedGroundingSamples(args.domain, sorted(set(data.seeds)), np.concatenate(data.states), cfg,
                                       embed_labels, args.posed_grounding, seed=args.seed + rank)
         data = Mixed(data, posed, args.posed_share)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
-        print(f"{args.domain}: {n} episodes, {len(data)} samples, {params / 1e6:.2f} M parameters, "
+        left = f" ({len(outliers)} left out)" if args.skip_outliers and outliers else ""
+        print(f"{args.domain}: {n} episodes{left}, {len(data)} samples, {params / 1e6:.2f} M parameters, "
               f"{world} process(es)", file=sys.stderr)
 
     def save(ema, step):

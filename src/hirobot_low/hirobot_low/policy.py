@@ -124,7 +124,7 @@ class LowLevelRunner:
         return actions, time.perf_counter() - t0
 
     def _joint_dims(self) -> list[int]:
-        """The arm joint dims of the action (per arm its joints, then its gripper)."""
+        """The action's arm joint dims (its relative ones; grippers and base velocities are not)."""
         return sorted(self.cfg.relative_action_dims)
 
     def _scripted(self, state: np.ndarray, command: str, new_command: bool, executed: int | None):

@@ -196,14 +196,15 @@ def test_expert_drives_with_noise_and_records_the_way_back():
         rows = []
         run_task(world, spec, rng=np.random.default_rng(5), ready_before_picks=True, drive_noise=noise,
                  noise_rng=np.random.default_rng([5, 2]),
-                 on_step=lambda a, label: rows.append((abs(world.base_pose()[2]), a[-1], label)))
+                 on_step=lambda a, label: rows.append((world.base_pose()[2], a[-1], label)))
         assert score_world(spec, world).success, noise
         return rows
 
     clean, noisy = drive(0.0), drive(0.5)
-    assert max(yaw for yaw, *_ in clean) < np.pi + 0.01  # the clean turn stops at the table's heading
-    past = [yaw for yaw, _, label in noisy if label == "go to the table" and yaw > np.pi + 0.2]
-    assert past, "no overshoot to learn from"
+    assert min(yaw for yaw, *_ in clean) > -np.pi - 0.01  # the clean half turn stops at the table's heading
+    to_table = [yaw for yaw, _, label in noisy if label == "go to the table"]
+    assert max(to_table) < 0.5, "the noisy half turn went the other way round"  # the demos must agree on it
+    assert min(to_table) < -np.pi - 0.2, "no overshoot to learn from"
     assert max(abs(turn) for _, turn, _ in noisy) <= 1.5  # the expert's own limit: the noise was not recorded
     assert [r[1:] for r in drive(0.5)] == [r[1:] for r in noisy]  # seeded
 

@@ -30,6 +30,7 @@ WRIST_ROLL = 4  # j5, about the forearm's x axis
 # DART drive noise (Expert(drive_noise=)): its correlation time. Only the turn rate is perturbed: noise on
 # the forward speed too (0.2 m/s per rad/s) left the base circling its goal, spinning 2.5 turns
 DRIVE_NOISE_SECONDS = 0.5
+HALF_TURN_MARGIN = 0.3  # rad: a turn's first heading error this close to +-pi is taken clockwise
 
 
 def solve_ik(world: World, arm: int, target: np.ndarray, yaw: float | None = None,
@@ -287,6 +288,7 @@ class Expert:
         scale = self.drive_noise * np.sqrt(1 - keep ** 2)
         with self.skill(label):
             for phase in ("turn", "drive", "face"):
+                turned = None  # the heading error a turn phase acted on last
                 for _ in range(int(6 * CONTROL_HZ)):
                     x, y, yaw = self.w.base_pose()
                     d = np.asarray(goal_xy) - [x, y]
@@ -298,6 +300,14 @@ class Expert:
                     if phase == "drive" and dist < 0.1:
                         # back up or go ahead without turning around at the very end
                         err = float(np.angle(np.exp(1j * (goal_yaw - yaw)))) if dist < 0.02 else err
+                    if phase != "drive":
+                        if turned is None and abs(err) > np.pi - HALF_TURN_MARGIN:
+                            # a half turn goes clockwise, as it does from the clean start: which way the
+                            # error wraps there is a hair's breadth, and drive noise must not flip it
+                            err = -abs(err)
+                        elif turned is not None and abs(err - turned) > np.pi:  # a turn goes on the way it started
+                            err += 2 * np.pi * np.sign(turned - err)
+                        turned = err
                     v = 0.0
                     if phase == "drive":
                         v = np.clip(2.0 * dist * np.cos(err), -0.5, 0.5)

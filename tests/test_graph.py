@@ -287,14 +287,9 @@ def test_children_end_when_the_launcher_is_killed(spawn, tmp_path):
     launch.wait_for(r"\[console\] .*listening")
     pid = started_pids(launch.text())["console"][0]
     launch.popen.send_signal(signal.SIGKILL)  # no chance to clean up: the children must still go
-
-    def exited() -> bool:  # a zombie has exited: reaping it is up to whoever adopted it
-        try:
-            return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
-        except psutil.NoSuchProcess:
-            return True
-
-    wait_until(exited, timeout=10, what=lambda: f"orphaned console {pid} to exit (it is {_status(pid)})")
+    # a zombie has exited: reaping it is up to whoever adopted it
+    wait_until(lambda: _status(pid) in ("gone", psutil.STATUS_ZOMBIE), timeout=10,
+               what=lambda: f"orphaned console {pid} to exit (it is {_status(pid)})")
 
 
 def test_launch_rejects_bad_graphs(tmp_path):

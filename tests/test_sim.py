@@ -184,6 +184,7 @@ def test_expert_starts_every_pick_from_the_start_pose_when_asked():
     plain = run_task(World("sandwich", 3, render=False), spec, rng=np.random.default_rng(3))
     assert "go back to home position" not in [s.label for s in plain.segments][:-1]  # off: as before
 
+
 def test_expert_drives_with_noise_and_records_the_way_back():
     """The grocery policy turns past the table's heading and never comes back: no demo shows it. With
     drive noise (DART) the base overshoots and the expert's recorded commands bring it back; the noise

@@ -141,20 +141,20 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
         print(f"initialized from {args.init}; new: {new or 'nothing'}", file=sys.stderr)
     # under the normalization trained with, the init's where it has one (every rank finds the same)
     outliers = data.outliers(model.action_mean.numpy(), model.action_std.numpy())
+    left_out = outliers if args.skip_outliers else []
     if rank == 0:
         for seed, z in outliers:
             print(f"warning: the {args.domain} episode of seed {seed} has actions {z} standard deviations from the "
                   "mean: a broken demo? (its samples would dominate the loss of every batch they are in)"
-                  + ("; left out" if args.skip_outliers else "; --skip-outliers leaves it out"), file=sys.stderr)
-    if args.skip_outliers and outliers:
-        data.leave_out(seed for seed, _ in outliers)
+                  + ("; left out" if left_out else "; --skip-outliers leaves it out"), file=sys.stderr)
+    data.leave_out(seed for seed, _ in left_out)
     if args.posed_grounding:
         posed = PosedGroundingSamples(args.domain, sorted(set(data.seeds)), np.concatenate(data.states), cfg,
                                       embed_labels, args.posed_grounding, seed=args.seed + rank)
         data = Mixed(data, posed, args.posed_share)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())
-        left = f" ({len(outliers)} left out)" if args.skip_outliers and outliers else ""
+        left = f" ({len(left_out)} left out)" if left_out else ""
         print(f"{args.domain}: {n} episodes{left}, {len(data)} samples, {params / 1e6:.2f} M parameters, "
               f"{world} process(es)", file=sys.stderr)
 

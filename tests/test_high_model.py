@@ -611,8 +611,8 @@ def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():
 
 def test_the_robots_word_rules_out_picks():
     """word_rules_out: "Ok, I'll leave the X." rules out X's pick until "Ok, I'll get the X too."; the
-    domain's stop reply every new pick but what a finish keeps (intent: the top slice, the basket)
-    and what it says it will get after; only the robot's own words count."""
+    domain's stop reply every new pick but what a finish keeps (intent: the top slice, the basket) until
+    the put that ends it is commanded, and what it says it will get after; only the robot's own words count."""
     from hirobot_high.policy import word_rules_out
 
     picks = ["pick up the red plastic cup", "pick up the blue plastic cup", "pick up the roast beef", "go back to home position"]
@@ -632,8 +632,16 @@ def test_the_robots_word_rules_out_picks():
     sandwich = ["pick up one slice of bread", "pick up the ham", "put the ham on the bread", "put the bread on top"]
     finish = [["user", "ok we're done"], ["robot", "Ok, I'll finish the sandwich now."]]
     assert word_rules_out(finish, sandwich, "sandwich") == {"pick up the ham"}
+    bottom = finish + [["command", "pick up one slice of bread"], ["command", "put the bread on the cutting board"]]
+    assert word_rules_out(bottom, sandwich, "sandwich") == {"pick up the ham"}  # the top slice is still to come
+    closed = bottom + [["command", "pick up one slice of bread"], ["command", "put the bread on top"]]
+    assert word_rules_out(closed, sandwich, "sandwich") == {"pick up the ham", "pick up one slice of bread"}
+    top_first = [["command", "put the bread on top"]] + finish  # a put before the stop ends nothing it keeps
+    assert word_rules_out(top_first, sandwich, "sandwich") == {"pick up the ham"}
     grocery = ["pick up the basket", "pick up the KitKat", "go to the table"]
-    assert word_rules_out([["robot", "Ok, let's go to the checkout."]], grocery, "grocery") == {"pick up the KitKat"}
+    checkout = [["robot", "Ok, let's go to the checkout."]]
+    assert word_rules_out(checkout, grocery, "grocery") == {"pick up the KitKat"}
+    assert word_rules_out(checkout + [["command", "put the basket on the table"]], grocery, "grocery") == set(grocery[:2])
 
 
 def test_the_gripper_gates_picks_and_puts_in_every_domain():

@@ -123,6 +123,8 @@ def done_objects(layout: Layout, done: list[str]) -> set:
 
 # the picks a finish ("that's all") still leaves to do: the sandwich's top slice, the basket to the checkout
 FINISH_KEEPS = {"sandwich": "pick up one slice of bread", "grocery": BASKET_PICK}
+# the put that ends what a finish keeps: after it the finish keeps no pick
+FINISH_ENDS = {"sandwich": "put the bread on top", "grocery": BASKET_PUT}
 
 
 def kept_by_finish(layout: Layout, obj_id: str) -> bool:

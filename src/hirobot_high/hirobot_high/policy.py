@@ -22,7 +22,7 @@ from hirobot_common.checkpoint import load_checkpoint
 
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
-from .intent import FINISH_KEEPS, HOME
+from .intent import FINISH_ENDS, FINISH_KEEPS, HOME
 from .modeling_hi_vlm import CLS, SEP, HiVLM
 from .pgen import ALSO_REPLY, CLARIFY, LEAVE_REPLY, STOP_REPLY, replies
 
@@ -141,14 +141,17 @@ def word_rules_out(turns: list, picks, domain: str) -> set:
     """The picks among ``picks`` that the robot's own word rules out, which its commands keep to: an
     object it has said it will leave (p_gen's LEAVE_REPLY) and not since said it will get (ALSO_REPLY),
     and after it has said it will stop (STOP_REPLY: intent's "finish") every new pick but FINISH_KEEPS' and
-    those it has said since it will get. A reply names an object as the words did ("napkin", "brown roast
-    beef"); a pick is of it where one name ends the other."""
-    left, added, finished = set(), set(), False
+    those it has said since it will get; FINISH_KEEPS' too once the put that ends it (FINISH_ENDS, the
+    sandwich's top slice) has been commanded since. A reply names an object as the words did ("napkin",
+    "brown roast beef"); a pick is of it where one name ends the other."""
+    left, added, finished, ended = set(), set(), False, False
     for who, text in turns:
+        if who == "command" and finished and text == FINISH_ENDS.get(domain):
+            ended = True
         if who != "robot":
             continue
         if text == STOP_REPLY[domain]:
-            finished, added = True, set()
+            finished, added, ended = True, set(), False
             continue
         m = _LEAVE.match(text) or _GET.match(text)
         if m is None:
@@ -161,7 +164,7 @@ def word_rules_out(turns: list, picks, domain: str) -> set:
         else:
             left, added = left - named, added | named
     if finished:
-        left |= {p for p in picks if p.startswith("pick up ") and p != FINISH_KEEPS.get(domain)} - added
+        left |= {p for p in picks if p.startswith("pick up ") and (ended or p != FINISH_KEEPS.get(domain))} - added
     return left
 
 

@@ -612,7 +612,7 @@ def test_a_put_under_way_when_the_user_speaks_goes_after_their_words():
 def test_the_robots_word_rules_out_picks():
     """word_rules_out: "Ok, I'll leave the X." rules out X's pick until "Ok, I'll get the X too."; the
     domain's stop reply every new pick but what a finish keeps (intent: the top slice, the basket) until
-    the put that ends it is commanded, and what it says it will get after; only the robot's own words count."""
+    the put that ends it has been commanded, and what it says it will get after; only the robot's own words count."""
     from hirobot_high.policy import word_rules_out
 
     picks = ["pick up the red plastic cup", "pick up the blue plastic cup", "pick up the roast beef", "go back to home position"]
@@ -636,8 +636,9 @@ def test_the_robots_word_rules_out_picks():
     assert word_rules_out(bottom, sandwich, "sandwich") == {"pick up the ham"}  # the top slice is still to come
     closed = bottom + [["command", "pick up one slice of bread"], ["command", "put the bread on top"]]
     assert word_rules_out(closed, sandwich, "sandwich") == {"pick up the ham", "pick up one slice of bread"}
-    top_first = [["command", "put the bread on top"]] + finish  # a put before the stop ends nothing it keeps
-    assert word_rules_out(top_first, sandwich, "sandwich") == {"pick up the ham"}
+    top_first = [["command", "put the bread on top"]] + finish  # closed before the stop: the finish keeps no pick
+    assert word_rules_out(top_first, sandwich, "sandwich") == {"pick up the ham", "pick up one slice of bread"}
+    assert word_rules_out([["command", "put the bread on top"]], sandwich, "sandwich") == set()  # no stop, no rule
     grocery = ["pick up the basket", "pick up the KitKat", "go to the table"]
     checkout = [["robot", "Ok, let's go to the checkout."]]
     assert word_rules_out(checkout, grocery, "grocery") == {"pick up the KitKat"}

@@ -142,16 +142,16 @@ def word_rules_out(turns: list, picks, domain: str) -> set:
     object it has said it will leave (p_gen's LEAVE_REPLY) and not since said it will get (ALSO_REPLY),
     and after it has said it will stop (STOP_REPLY: intent's "finish") every new pick but FINISH_KEEPS' and
     those it has said since it will get; FINISH_KEEPS' too once the put that ends it (FINISH_ENDS, the
-    sandwich's top slice) has been commanded since. A reply names an object as the words did ("napkin",
-    "brown roast beef"); a pick is of it where one name ends the other."""
+    sandwich's top slice) has been commanded, before the stop or after it. A reply names an object as the
+    words did ("napkin", "brown roast beef"); a pick is of it where one name ends the other."""
     left, added, finished, ended = set(), set(), False, False
     for who, text in turns:
-        if who == "command" and finished and text == FINISH_ENDS.get(domain):
+        if who == "command" and text == FINISH_ENDS.get(domain):
             ended = True
         if who != "robot":
             continue
         if text == STOP_REPLY[domain]:
-            finished, added, ended = True, set(), False
+            finished, added = True, set()
             continue
         m = _LEAVE.match(text) or _GET.match(text)
         if m is None:

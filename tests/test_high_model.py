@@ -741,3 +741,44 @@ def test_a_first_home_needs_a_margin_over_the_likeliest_pick():
     kept = HighLevelRunner("checkpoints/high", "table_bussing", home_margin=100.0, demo_order_margin=0.0)
     assert kept.decide(image, stop, state=state, holding=False).command == HOME
     world.close()
+
+
+def test_a_drive_under_way_allows_no_pick_or_put_before_its_stop():
+    """drive_allows: the latest command a drive, the base short of its stop: no pick or put; at the
+    stop (any yaw turn count), after a pick, or with no usable state: everything. The shipped grocery
+    VLM, posed as in a closed-loop episode (seed 1002, 1 s into "go to the shelf", 0.27 m short, the
+    low level's grippers a fifth and a third shut), asks for the juice without the gate, and keeps
+    driving with it."""
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hirobot_high.policy import drive_allows
+    from hirobot_sim.expert import SHELF_STOP, TABLE_STOP
+    from hirobot_sim.world import World
+
+    labels = ["go to the shelf", "go to the table", "pick up the juice", "pick up the basket",
+              "put the juice in the basket", "put the basket on the table", "go back to home position"]
+    drives = ["go to the shelf", "go to the table", "go back to home position"]
+    arms = np.zeros(14)
+    def at(*pose):
+        return np.concatenate([arms, pose])
+    assert drive_allows(labels, ["go to the shelf"], at(0.47, -0.02, 0.04)) == drives
+    assert drive_allows(labels, ["go to the shelf"], at(*SHELF_STOP)) == labels
+    assert drive_allows(labels, ["go to the table"], at(*SHELF_STOP)) == drives  # the other drive's stop
+    assert drive_allows(labels, ["go to the table"], at(TABLE_STOP[0], TABLE_STOP[1], TABLE_STOP[2] - 2 * np.pi)) == labels
+    assert drive_allows(labels, ["go to the shelf", "pick up the juice"], at(0.47, 0.0, 0.0)) == labels
+    assert drive_allows(labels, ["go to the shelf"], None) == labels
+    assert drive_allows(labels, ["go to the shelf"], at(np.nan, 0.0, 0.0)) == labels
+    assert drive_allows(labels, [], at(0.0, 0.0, 0.0)) == labels
+
+    world = World("grocery", 1002)
+    world.set_base_pose(0.466, -0.017, 0.041)
+    for arm, (q, grip) in enumerate([((0.016, -1.619, 1.649, 1.202, 0.0, -0.006), 0.205),
+                                     ((-0.017, -1.604, 1.664, 1.206, 0.0, -0.062), 0.357)]):
+        world.set_arm_configuration(arm, np.array(q))
+        world.close_gripper(arm, grip)
+    image, state = world.render("base"), world.state()
+    world.close()
+    turns = [["user", "get all the drinks"], ["robot", "Sure, I'll get all the drinks."], ["command", "go to the shelf"]]
+    plain = HighLevelRunner("checkpoints/high", "grocery", drive_gate=False)
+    assert plain.decide(image, turns, state=state, holding=False).command.startswith("pick up ")
+    assert HighLevelRunner("checkpoints/high", "grocery").decide(image, turns, state=state, holding=False).command in drives

@@ -35,6 +35,7 @@ high_level:
     put_under_way_last: true  # a put still under way (the gripper holds) when the user spoke: after their words, as in training
     keep_word: true           # no pick its own words rule out ("Ok, I'll leave the bowl.", "Ok, I'll stop here."), said before or now
     grip_gate: true           # the gripper holds something: no pick; it holds nothing: no put (every domain)
+    drive_gate: true          # a drive under way: no pick or put until the base stands at its stop (grocery; the joint state's base pose)
     home_margin: -1.0         # a first home with picks afforded needs this many nats over the likeliest pick; -1: the checkpoint's (1 in bussing), 0: off
     words_margin: -1.0        # the demo-order choice also weighs picks the words push down at most this many nats more than its own (against "clean up the table"); -1: the checkpoint's (0.5 in bussing), 0: off (off, too, with demo_order_margin 0)
 

@@ -54,6 +54,7 @@ class HighLevelNode(Node):
         self.declare_parameter("put_under_way_last", True)
         self.declare_parameter("keep_word", True)  # no pick that the robot's own words rule out
         self.declare_parameter("grip_gate", True)  # the gripper holds something: no pick; nothing: no put
+        self.declare_parameter("drive_gate", True)  # a drive under way: no pick or put until the base is at its stop
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
         # the demo-order choice also weighs picks the user's words push down at most this many nats more
@@ -86,6 +87,7 @@ class HighLevelNode(Node):
                                           put_last=bool(p("put_under_way_last").value),
                                           keep_word=bool(p("keep_word").value),
                                           grip_gate=bool(p("grip_gate").value),
+                                          drive_gate=bool(p("drive_gate").value),
                                           home_margin=checkpoints_choice("home_margin"),
                                           words_margin=checkpoints_choice("words_margin"))
         else:

@@ -16,9 +16,11 @@ import re
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from hirobot_common.checkpoint import load_checkpoint
+from hirobot_sim.expert import DRIVE_STOPS, pose_at
 
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
@@ -86,6 +88,19 @@ def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
         return labels
     ruled = "pick up " if holding else "put "
     return [label for label in labels if not label.startswith(ruled)]
+
+
+def drive_allows(labels: list[str], issued, state) -> list[str]:
+    """While the latest command is a drive and the base does not yet stand at its stop (DRIVE_STOPS;
+    the joint state's base x, y, yaw, World.state's last three), no pick or put: the images do not
+    tell a drive's last half metre from its end (the closed loop's VLM picked a second after "go to the
+    shelf", 0.3 m short, and the low level cannot pick from there). Once a pick or put has been sent,
+    a base drifting off its stop rules nothing out. No state (None, not finite), everything."""
+    stop = DRIVE_STOPS.get(issued[-1]) if len(issued) else None
+    state = None if state is None else np.asarray(state, np.float64).reshape(-1)
+    if stop is None or state is None or len(state) < 3 or not np.isfinite(state).all() or pose_at(state[-3:], stop):
+        return labels
+    return [label for label in labels if not label.startswith("pick up ") and put_object(label) is None]
 
 
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
@@ -186,6 +201,8 @@ class HighLevelRunner:
     pick that the robot's own word rules out, said before or with it (``word_rules_out``).
     ``grip_gate``: no pick while the gripper holds something, no put while it holds nothing
     (``gripper_allows``, in every domain; the put gate, which also reads the head, is bussing's alone).
+    ``drive_gate``: no pick or put while a drive is under way, until the base stands at its stop
+    (``drive_allows``, from the joint state's base pose: grocery).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
     ``words_margin``: the demo-order choice also weighs the afforded picks whose score the user's words
@@ -197,7 +214,7 @@ class HighLevelRunner:
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
                  utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
                  keep_word: bool = True, home_margin: float | None = None, grip_gate: bool = True,
-                 words_margin: float | None = None):
+                 words_margin: float | None = None, drive_gate: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -233,7 +250,7 @@ class HighLevelRunner:
             if words_margin:
                 raise ValueError(f"words_margin {words_margin} needs the demo-order choice, which demo_order_margin 0 turns off")
             self.words_margin = 0.0  # the checkpoint's, with that choice off here
-        self.put_last, self.keep_word, self.grip_gate = put_last, keep_word, grip_gate
+        self.put_last, self.keep_word, self.grip_gate, self.drive_gate = put_last, keep_word, grip_gate, drive_gate
         # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
         self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin
         self._tries: dict = {}
@@ -259,6 +276,8 @@ class HighLevelRunner:
                                    self.gate_puts, holding) if self.affordances else self.skills
         if self.grip_gate:
             labels = gripper_allows(labels, holding)
+        if self.drive_gate:
+            labels = drive_allows(labels, issued, state)
         if self.keep_word:
             ruled = word_rules_out(turns, labels, self.domain)
             labels = [label for label in labels if label not in ruled]

@@ -359,6 +359,7 @@ BASKET_SLOTS = [(-0.05, -0.07), (-0.05, 0.07), (0.05, -0.07), (0.05, 0.07), (0.0
 SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 BASKET_PICK, BASKET_PUT = "pick up the basket", "put the basket on the table"  # the grocery checkout
+DRIVE_STOPS = {"go to the shelf": SHELF_STOP, "go to the table": TABLE_STOP}  # drive command -> where it ends
 
 
 def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:
@@ -381,11 +382,11 @@ def plan(layout: Layout, spec: TaskSpec) -> list[tuple]:
     Needs only the layout, so language generation can plan without a simulation."""
     steps = []
     if layout.domain == "grocery":
-        steps.append(("go to the shelf", "drive", SHELF_STOP))
+        steps.append(("go to the shelf", "drive", DRIVE_STOPS["go to the shelf"]))
     first_bread = True
     for obj_id, dest in spec.targets.items():
         if obj_id == "basket":
-            steps.append(("go to the table", "drive", TABLE_STOP))
+            steps.append(("go to the table", "drive", DRIVE_STOPS["go to the table"]))
             steps.append((BASKET_PICK, "pick", obj_id))
             steps.append((BASKET_PUT, "place", obj_id, dest))
             continue

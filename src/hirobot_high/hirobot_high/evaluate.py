@@ -37,14 +37,14 @@ HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "
 
 def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
                 affordance_threshold: float = 0.5, constrain_utterances: bool = True, put_last: bool = True,
-                keep_word: bool = True, grip_gate: bool = True):
+                keep_word: bool = True, grip_gate: bool = True, drive_gate: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
     return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold,
                            constrain_utterances=constrain_utterances, put_last=put_last, keep_word=keep_word,
-                           grip_gate=grip_gate)
+                           grip_gate=grip_gate, drive_gate=drive_gate)
 
 
 def frame_in(ep, segment) -> int:
@@ -206,6 +206,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-grip-gate", action="store_true",
                     help="ablation: picks and puts whatever the gripper holds (policy.gripper_allows; bussing's put "
                          "gate still reads it)")
+    ap.add_argument("--no-drive-gate", action="store_true",
+                    help="ablation: picks and puts while a drive is under way (policy.drive_allows)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     report = {}
@@ -213,7 +215,8 @@ def main(argv=None) -> int:
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
                              constrain_utterances=not args.free_utterances, put_last=not args.history_as_sent,
-                             keep_word=not args.no_keep_word, grip_gate=not args.no_grip_gate)
+                             keep_word=not args.no_keep_word, grip_gate=not args.no_grip_gate,
+                             drive_gate=not args.no_drive_gate)
         grip = not args.no_gripper_feedback
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes, gripper_feedback=grip),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain, gripper_feedback=grip)}

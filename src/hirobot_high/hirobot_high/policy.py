@@ -260,7 +260,7 @@ class HighLevelRunner:
     def decide(self, image, turns: list, on_command=None, state=None, holding: bool | None = None) -> Decision:
         """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
         ``state``: the robot's joint state (World.state layout), used when the model takes it
-        (HiVLMConfig.state_dim; None or not finite: decided without it); ``holding``: whether the
+        (HiVLMConfig.state_dim; None or not finite: decided without it) and by the drive gate; ``holding``: whether the
         gripper holds an object (its object detection, for the put gate and ``grip_gate``; None: not known).
         ``on_command(label)`` is called as soon as the command is final, before decide returns: after the
         utterance, which binds it with ``keep_word``."""

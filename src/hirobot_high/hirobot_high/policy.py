@@ -92,9 +92,10 @@ def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
 
 def drive_allows(labels: list[str], issued, state) -> list[str]:
     """While the latest command is a drive and the base does not yet stand at its stop (DRIVE_STOPS;
-    the joint state's base x, y, yaw, World.state's last three), no pick or put: the images do not
-    tell a drive's last half metre from its end (the closed loop's VLM picked a second after "go to the
-    shelf", 0.3 m short, and the low level cannot pick from there). Once a pick or put has been sent,
+    the joint state's base x, y, yaw, World.state's last three), no pick or put: the VLM does not
+    reliably tell a drive's end (in the closed loop it picked a second into "go to the shelf", 0.3 m
+    short, misled by grippers the low level's drive had closed a third), and the low level cannot pick
+    from there. Once a pick or put has been sent,
     a base drifting off its stop rules nothing out. No state (None, not finite), everything."""
     stop = DRIVE_STOPS.get(issued[-1]) if len(issued) else None
     state = None if state is None else np.asarray(state, np.float64).reshape(-1)

@@ -95,13 +95,13 @@ def drive_allows(labels: list[str], issued, state) -> list[str]:
     the joint state's base x, y, yaw, World.state's last three), no pick or put: the VLM does not
     reliably tell a drive's end (in the closed loop it picked a second into "go to the shelf", 0.3 m
     short, misled by grippers the low level's drive had closed a third), and the low level cannot pick
-    from there. Once a pick or put has been sent,
-    a base drifting off its stop rules nothing out. No state (None, not finite), everything."""
+    from there. Once a pick or put has been sent, a base drifting off its stop rules nothing out. No
+    state (None, not finite), everything."""
     stop = DRIVE_STOPS.get(issued[-1]) if len(issued) else None
     state = None if state is None else np.asarray(state, np.float64).reshape(-1)
     if stop is None or state is None or len(state) < 3 or not np.isfinite(state).all() or pose_at(state[-3:], stop):
         return labels
-    return [label for label in labels if not label.startswith("pick up ") and put_object(label) is None]
+    return [label for label in labels if not label.startswith(("pick up ", "put "))]  # as gripper_allows reads them
 
 
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
@@ -261,8 +261,9 @@ class HighLevelRunner:
     def decide(self, image, turns: list, on_command=None, state=None, holding: bool | None = None) -> Decision:
         """``image``: (H, W, 3) uint8 overview camera; ``turns``: [[role, text]] oldest first;
         ``state``: the robot's joint state (World.state layout), used when the model takes it
-        (HiVLMConfig.state_dim; None or not finite: decided without it) and by the drive gate; ``holding``: whether the
-        gripper holds an object (its object detection, for the put gate and ``grip_gate``; None: not known).
+        (HiVLMConfig.state_dim; None or not finite: decided without it) and by the drive gate;
+        ``holding``: whether the gripper holds an object (its object detection, for the put gate and
+        ``grip_gate``; None: not known).
         ``on_command(label)`` is called as soon as the command is final, before decide returns: after the
         utterance, which binds it with ``keep_word``."""
         t0 = time.perf_counter()

@@ -782,3 +782,22 @@ def test_a_drive_under_way_allows_no_pick_or_put_before_its_stop():
     plain = HighLevelRunner("checkpoints/high", "grocery", drive_gate=False)
     assert plain.decide(image, turns, state=state, holding=False).command.startswith("pick up ")
     assert HighLevelRunner("checkpoints/high", "grocery").decide(image, turns, state=state, holding=False).command in drives
+
+
+def test_the_basket_is_afforded_only_near_the_checkout_table():
+    """place_allows: the basket's skills within 0.3 m of the table's stop (any yaw: the base creeps during
+    arm skills), every other skill anywhere; no usable state, everything."""
+    from hirobot_high.policy import place_allows
+    from hirobot_sim.expert import SHELF_STOP, TABLE_STOP
+
+    labels = ["go to the table", "pick up the juice", "put the juice in the basket", "pick up the basket",
+              "put the basket on the table", "go back to home position"]
+    basket = ["pick up the basket", "put the basket on the table"]
+    def at(*pose):
+        return np.concatenate([np.zeros(14), pose])
+    assert place_allows(labels, at(*SHELF_STOP)) == [label for label in labels if label not in basket]
+    assert place_allows(labels, at(0.0, 0.0, 0.0)) == [label for label in labels if label not in basket]
+    assert place_allows(labels, at(*TABLE_STOP)) == labels
+    assert place_allows(labels, at(TABLE_STOP[0] + 0.2, 0.1, 2.0)) == labels  # crept off the stop, still there
+    assert place_allows(labels, None) == labels
+    assert place_allows(labels, at(np.nan, 0.0, 0.0)) == labels

@@ -36,6 +36,8 @@ high_level:
     keep_word: true           # no pick its own words rule out ("Ok, I'll leave the bowl.", "Ok, I'll stop here."), said before or now
     grip_gate: true           # the gripper holds something: no pick; it holds nothing: no put (every domain)
     drive_gate: true          # a drive under way: no pick or put until the base stands at its stop (grocery; the joint state's base pose)
+    place_gate: true          # no basket skill farther than 0.3 m from the checkout table's stop (grocery; the joint state's base pose)
+    look_checkpoint: auto     # on arrival at the shelf, which items it holds (the overview camera at full resolution); no pick of others (grocery): auto = checkpoints/look_<domain> where the domain has a look, "" = off
     home_margin: -1.0         # a first home with picks afforded needs this many nats over the likeliest pick; -1: the checkpoint's (1 in bussing), 0: off
     words_margin: -1.0        # the demo-order choice also weighs picks the words push down at most this many nats more than its own (against "clean up the table"); -1: the checkpoint's (0.5 in bussing), 0: off (off, too, with demo_order_margin 0)
 

@@ -114,6 +114,8 @@ def train(model, data, cfg, out, save_fn, *, steps: int, batch_size: int, seed: 
             decay = min(cfg.ema_decay, (1 + step) / (10 + step))
             for e, p in zip(ema.parameters(), model.parameters()):
                 e.lerp_(p, 1.0 - decay)
+            for e, b in zip(ema.buffers(), model.buffers()):  # batch norm's statistics: the model's own
+                e.copy_(b)
         step += 1
         window.append(loss.item())
         for k, v in info.items():  # the loss's parts (auxiliary losses), logged beside it

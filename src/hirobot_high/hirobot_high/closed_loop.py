@@ -57,21 +57,24 @@ CHUNK_EVERY = 5           # control steps per low-level chunk (0.1 s: the node's
 EPISODE_SECONDS = 45.0
 ROOT = pathlib.Path(os.environ.get("HIROBOT_ROOT", pathlib.Path(__file__).resolve().parents[3]))
 HIGH_CHECKPOINTS = {"hi_robot": "high", "hi_robot_no_synth": "high_no_synthetic"}  # method -> name in checkpoints/
-CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
+LOOK_CHECKPOINTS = {"grocery": "look_grocery"}  # domain -> its look (look.py), for the VLM methods
+CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *LOOK_CHECKPOINTS.values(),
+                    *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
-# how the robot runs: --pick-retry (None: the low level's default) and --no-gripper-feedback, set in
-# every worker (use_checkpoints)
-_robot = {"pick_retry_s": None, "gripper_feedback": True}
+# how the robot runs: --pick-retry (None: the low level's default), --no-gripper-feedback and --no-look,
+# set in every worker (use_checkpoints)
+_robot = {"pick_retry_s": None, "gripper_feedback": True, "look": True}
 
 
-def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, gripper_feedback: bool = True) -> None:
+def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, gripper_feedback: bool = True,
+                    look: bool = True) -> None:
     """Evaluate the checkpoints at these paths in place of the shipped ones of these names;
     ``pick_retry_s``: the low level's (LowLevelRunner; None: its default); ``gripper_feedback``: both
     levels are told whether the gripper holds an object (World.grasping), as the bridge's joint
-    efforts tell the nodes."""
+    efforts tell the nodes; ``look``: the VLM methods look with the domain's look (LOOK_CHECKPOINTS)."""
     _replaced.clear()
     _replaced.update(replaced)
-    _robot.update(pick_retry_s=pick_retry_s, gripper_feedback=gripper_feedback)
+    _robot.update(pick_retry_s=pick_retry_s, gripper_feedback=gripper_feedback, look=look)
     _high.cache_clear()
     _low.cache_clear()
 
@@ -108,6 +111,8 @@ def episode_checkpoints(domain: str, method: str) -> dict:
     names = {"low": low_checkpoint(domain, method)}
     if method in HIGH_CHECKPOINTS:
         names["high"] = HIGH_CHECKPOINTS[method]
+        if _robot["look"] and domain in LOOK_CHECKPOINTS:
+            names["look"] = LOOK_CHECKPOINTS[domain]
     return {role: recorded_checkpoint(name) for role, name in names.items()}
 
 
@@ -198,7 +203,8 @@ def _high(method: str, domain: str):
         from .data import domain_skills
         return ZeroShotHighLevel(domain_skills(domain), threads=1)
     from .policy import HighLevelRunner
-    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1)
+    look = checkpoint_path(LOOK_CHECKPOINTS[domain]) if _robot["look"] and domain in LOOK_CHECKPOINTS else None
+    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1, look=look)
 
 
 @functools.lru_cache(maxsize=3)
@@ -430,6 +436,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-gripper-feedback", action="store_true",
                     help="the levels are not told whether the gripper holds an object (a robot without "
                          "object detection): the put gate reads the head, a pick starts over by time alone")
+    ap.add_argument("--no-look", action="store_true",
+                    help="the VLM methods do not look at the grocery shelf on arrival (look.py)")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
@@ -438,7 +446,7 @@ def main(argv=None) -> int:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
         ap.error(str(exc))
-    use_checkpoints(replaced, args.pick_retry, not args.no_gripper_feedback)
+    use_checkpoints(replaced, args.pick_retry, not args.no_gripper_feedback, not args.no_look)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
@@ -476,7 +484,7 @@ def main(argv=None) -> int:
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints,
-                                             (replaced, args.pick_retry, not args.no_gripper_feedback)) as pool, \
+                                             (replaced, args.pick_retry, not args.no_gripper_feedback, not args.no_look)) as pool, \
             open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")

@@ -37,14 +37,30 @@ HANDWRITTEN = pathlib.Path(__file__).resolve().parents[3] / "tests" / "data" / "
 
 def make_policy(method: str, checkpoint: str | None, domain: str, affordances: bool = True,
                 affordance_threshold: float = 0.5, constrain_utterances: bool = True, put_last: bool = True,
-                keep_word: bool = True, grip_gate: bool = True, drive_gate: bool = True):
+                keep_word: bool = True, grip_gate: bool = True, drive_gate: bool = True, look: str | None = None,
+                place_gate: bool = True):
     if method == "zero_shot":
         from .baselines import ZeroShotHighLevel
         return ZeroShotHighLevel(domain_skills(domain))
     from .policy import HighLevelRunner
     return HighLevelRunner(checkpoint, domain, affordances=affordances, affordance_threshold=affordance_threshold,
                            constrain_utterances=constrain_utterances, put_last=put_last, keep_word=keep_word,
-                           grip_gate=grip_gate, drive_gate=drive_gate)
+                           grip_gate=grip_gate, drive_gate=drive_gate, look=look, place_gate=place_gate)
+
+
+def look_as_arrived(policy, ep, domain: str, frame: int) -> None:
+    """What the policy's look (if any) has seen at demo ``frame``: the look at the first frame where the
+    base stood at the look's stop, if that came by then, as the runner takes it on arrival; else nothing."""
+    look = getattr(policy, "look", None)
+    if look is None:
+        return
+    from hirobot_sim.expert import DRIVE_STOPS, pose_at
+
+    look.seen = None
+    stop = DRIVE_STOPS[look.spec.drive]
+    arrived = next((f for f in range(frame + 1) if pose_at(frame_state(ep, f)[-3:], stop)), None)
+    if arrived is not None:
+        look.observe(ep.images[OVERVIEW_CAMERA[domain]][arrived])
 
 
 def frame_in(ep, segment) -> int:
@@ -107,6 +123,7 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         layout = sample_layout(domain, ep.seed)
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
+            look_as_arrived(policy, ep, domain, ex.frame)
             d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame),
                               holding=gripper_reading(layout, ex.done, gripper_feedback))
             rows.append({"scenario": ex.scenario, "follows": ex.follows, "since": ex.since,
@@ -138,6 +155,7 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN, gripper_f
         turns = [["user", item["said"][0]]]
         d = policy.decide(frames[start], turns, state=frame_state(ep, start),
                           holding=gripper_reading(layout, [], gripper_feedback))
+        look_as_arrived(policy, ep, domain, now)
         holding = gripper_reading(layout, done, gripper_feedback)
         if d.utterance:
             turns.append(["robot", d.utterance])
@@ -208,15 +226,22 @@ def main(argv=None) -> int:
                          "gate still reads it)")
     ap.add_argument("--no-drive-gate", action="store_true",
                     help="ablation: picks and puts while a drive is under way (policy.drive_allows)")
+    ap.add_argument("--no-place-gate", action="store_true",
+                    help="ablation: the basket's skills away from the checkout table too (policy.place_allows)")
+    ap.add_argument("--no-look", action="store_true",
+                    help="ablation: no look at the grocery shelf on arrival (look.py)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
+    from .closed_loop import LOOK_CHECKPOINTS, checkpoint_path
+
     report = {}
     for domain in args.domains.split(","):
+        look = checkpoint_path(LOOK_CHECKPOINTS[domain]) if domain in LOOK_CHECKPOINTS and not args.no_look else None
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
                              constrain_utterances=not args.free_utterances, put_last=not args.history_as_sent,
                              keep_word=not args.no_keep_word, grip_gate=not args.no_grip_gate,
-                             drive_gate=not args.no_drive_gate)
+                             drive_gate=not args.no_drive_gate, look=look, place_gate=not args.no_place_gate)
         grip = not args.no_gripper_feedback
         report[domain] = {"synthetic": evaluate_synthetic(policy, args.demos, domain, args.episodes, gripper_feedback=grip),
                           "handwritten": evaluate_handwritten(policy, args.demos, domain, gripper_feedback=grip)}

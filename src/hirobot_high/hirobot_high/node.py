@@ -55,6 +55,9 @@ class HighLevelNode(Node):
         self.declare_parameter("keep_word", True)  # no pick that the robot's own words rule out
         self.declare_parameter("grip_gate", True)  # the gripper holds something: no pick; nothing: no put
         self.declare_parameter("drive_gate", True)  # a drive under way: no pick or put until the base is at its stop
+        self.declare_parameter("place_gate", True)  # no basket skill away from the checkout table
+        # the look at the shelf on arrival (look.py): "auto" = checkpoints/look_<domain> where the domain has one, "" = off
+        self.declare_parameter("look_checkpoint", "auto")
         # a first home with picks afforded needs this many nats over the likeliest; negative: the checkpoint's
         self.declare_parameter("home_margin", -1.0)
         # the demo-order choice also weighs picks the user's words push down at most this many nats more
@@ -75,10 +78,18 @@ class HighLevelNode(Node):
             self.policy = ZeroShotHighLevel(domain_skills(self.domain), threads=int(p("threads").value))
         elif method == "vlm":
             from .policy import HighLevelRunner
-            checkpoint = pathlib.Path(p("checkpoint").value)
-            if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
-                checkpoint = pathlib.Path(os.environ["HIROBOT_ROOT"]) / checkpoint
-            self.policy = HighLevelRunner(str(checkpoint), self.domain, threads=int(p("threads").value),
+            from .look import LOOKS
+
+            def resolved(path: str) -> str:  # relative: to the working directory, else to HIROBOT_ROOT
+                path = pathlib.Path(path)
+                if not path.is_absolute() and not path.exists() and "HIROBOT_ROOT" in os.environ:
+                    path = pathlib.Path(os.environ["HIROBOT_ROOT"]) / path
+                return str(path)
+
+            look = str(p("look_checkpoint").value)
+            if look == "auto":
+                look = f"checkpoints/look_{self.domain}" if self.domain in LOOKS else ""
+            self.policy = HighLevelRunner(resolved(p("checkpoint").value), self.domain, threads=int(p("threads").value),
                                           affordances=bool(p("affordances").value),
                                           affordance_threshold=float(p("affordance_threshold").value),
                                           constrain_utterances=bool(p("constrain_utterances").value),
@@ -88,8 +99,10 @@ class HighLevelNode(Node):
                                           keep_word=bool(p("keep_word").value),
                                           grip_gate=bool(p("grip_gate").value),
                                           drive_gate=bool(p("drive_gate").value),
+                                          place_gate=bool(p("place_gate").value),
                                           home_margin=checkpoints_choice("home_margin"),
-                                          words_margin=checkpoints_choice("words_margin"))
+                                          words_margin=checkpoints_choice("words_margin"),
+                                          look=resolved(look) if look else None)
         else:
             raise ValueError(f"unknown method {method!r}: vlm or zero_shot")
         self.period = float(p("period").value)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from hirobot_common.checkpoint import load_checkpoint
-from hirobot_sim.expert import DRIVE_STOPS, pose_at
+from hirobot_sim.expert import DRIVE_STOPS, SKILL_STOPS, pose_at
 
 from .configuration_hi_vlm import DEMO_ORDER_ROWS, PLAIN_TASK, HiVLMConfig
 from .data import encode_turns, image_tensor, robot_state, token_ids, unintelligible
@@ -102,6 +102,19 @@ def drive_allows(labels: list[str], issued, state) -> list[str]:
     if stop is None or state is None or len(state) < 3 or not np.isfinite(state).all() or pose_at(state[-3:], stop):
         return labels
     return [label for label in labels if not label.startswith(("pick up ", "put "))]  # as gripper_allows reads them
+
+
+def place_allows(labels: list[str], state, radius_m: float = 0.3) -> list[str]:
+    """No skill that is done at one stop only (SKILL_STOPS: the basket's, at the checkout table) while the
+    base (the joint state's last three, x y yaw) stands farther than ``radius_m`` from that stop: the
+    VLM asked for the basket at the shelf, a drive early (README). The radius, not the drive's 5 cm, so
+    that the base's creep during arm skills rules nothing out. No state (None, not finite), everything."""
+    state = None if state is None else np.asarray(state, np.float64).reshape(-1)
+    if state is None or len(state) < 3 or not np.isfinite(state).all():
+        return labels
+    x, y = state[-3], state[-2]
+    return [label for label in labels
+            if label not in SKILL_STOPS or np.hypot(x - SKILL_STOPS[label][0], y - SKILL_STOPS[label][1]) <= radius_m]
 
 
 def affordable_skills(skills: list[str], scene_labels, scene: torch.Tensor, issued=(),
@@ -203,7 +216,11 @@ class HighLevelRunner:
     ``grip_gate``: no pick while the gripper holds something, no put while it holds nothing
     (``gripper_allows``, in every domain; the put gate, which also reads the head, is bussing's alone).
     ``drive_gate``: no pick or put while a drive is under way, until the base stands at its stop
-    (``drive_allows``, from the joint state's base pose: grocery).
+    (``drive_allows``, from the joint state's base pose: grocery). ``place_gate``: no basket skill away
+    from the checkout table (``place_allows``: grocery).
+    ``look``: a look checkpoint of the domain (look.py: the overview camera's shelf, at full resolution,
+    when the base arrives there); then no pick of an item it did not see there, or has put away since
+    (``look_threshold``: None, the look checkpoint's).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
     ``words_margin``: the demo-order choice also weighs the afforded picks whose score the user's words
@@ -215,7 +232,8 @@ class HighLevelRunner:
                  affordance_threshold: float = 0.5, gate_puts: bool | None = None, constrain_utterances: bool = True,
                  utterance_beams: int = 4, demo_order_margin: float | None = None, put_last: bool = True,
                  keep_word: bool = True, home_margin: float | None = None, grip_gate: bool = True,
-                 words_margin: float | None = None, drive_gate: bool = True):
+                 words_margin: float | None = None, drive_gate: bool = True, look=None, look_threshold: float | None = None,
+                 place_gate: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_high_level(checkpoint)
@@ -252,8 +270,13 @@ class HighLevelRunner:
                 raise ValueError(f"words_margin {words_margin} needs the demo-order choice, which demo_order_margin 0 turns off")
             self.words_margin = 0.0  # the checkpoint's, with that choice off here
         self.put_last, self.keep_word, self.grip_gate, self.drive_gate = put_last, keep_word, grip_gate, drive_gate
+        self.place_gate = place_gate
         # None: the checkpoint's choice (meta home_margins, see _home_or_pick); 0: off
         self.home_margin = self.meta.get("home_margins", {}).get(domain, 0.0) if home_margin is None else home_margin
+        self.look = None
+        if look is not None:
+            from .look import Look
+            self.look = Look(look, domain, look_threshold)
         self._tries: dict = {}
         from .data import encoder
         self.tokenizer = encoder().tokenizer
@@ -280,6 +303,13 @@ class HighLevelRunner:
             labels = gripper_allows(labels, holding)
         if self.drive_gate:
             labels = drive_allows(labels, issued, state)
+        if self.place_gate:
+            labels = place_allows(labels, state)
+        if self.look is not None:
+            there = self.look.update(image, issued, state)
+            if there is not None:  # the pick under way stays, whatever the look said
+                labels = [label for label in labels if label not in self.look.labels or label in there
+                          or (issued and label == issued[-1])]
         if self.keep_word:
             ruled = word_rules_out(turns, labels, self.domain)
             labels = [label for label in labels if label not in ruled]

@@ -53,10 +53,21 @@ def start_state(world) -> tuple:
     return world.data.qpos.copy(), world.data.ctrl.copy(), dict(world.attached)
 
 
+def put_in_basket(world, objects) -> None:
+    """Pose ``objects`` in the grocery basket's slots, riding on it: taken from the shelf."""
+    from hirobot_sim.expert import BASKET_SLOTS
+
+    R = world.data.xmat[world.body["basket"]].reshape(3, 3)
+    for i, o in enumerate(objects):
+        slot = BASKET_SLOTS[i % len(BASKET_SLOTS)]
+        pos = world.position("basket") + R @ np.array([slot[0], slot[1], 0.0])
+        world.set_object_position(o, pos + [0.0, 0.0, world.layout.object(o).kind_info.half_height + 0.005], ride_on="basket")
+
+
 def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
     """Pose ``world`` (whose ``start_state`` is ``start``) as a random moment of its task; returns the
     ids of the objects still to be picked."""
-    from hirobot_sim.expert import BASKET_SLOTS, SHELF_STOP, TABLE_STOP, IKError, home_configuration, place_target, solve_ik
+    from hirobot_sim.expert import SHELF_STOP, TABLE_STOP, IKError, home_configuration, place_target, solve_ik
 
     from .intent import natural_destination
 
@@ -77,11 +88,7 @@ def random_view(world, rng: np.random.Generator, start: tuple) -> set[str]:
         stop = [(0.0, 0.0, 0.0), SHELF_STOP, TABLE_STOP][where]
         done = [[], done, objects][where]
         world.set_base_pose(stop[0] + rng.normal(0, 0.03), stop[1] + rng.normal(0, 0.03), stop[2] + rng.normal(0, 0.05))
-        R = world.data.xmat[world.body["basket"]].reshape(3, 3)
-        for i, o in enumerate(done):
-            slot = BASKET_SLOTS[i % len(BASKET_SLOTS)]
-            pos = world.position("basket") + R @ np.array([slot[0], slot[1], 0.0])
-            world.set_object_position(o, pos + [0.0, 0.0, lay.object(o).kind_info.half_height + 0.005], ride_on="basket")
+        put_in_basket(world, done)
     else:
         stack: list = []
         height: dict = {}  # dropped into a box one above the other: overlapping bodies would fly apart

@@ -100,12 +100,12 @@ def heatmap_cross_entropy(logits: torch.Tensor, pixel: torch.Tensor, sigma: floa
 
 
 def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
-    """(B, N, 3, S, S) -> the same, each image shifted by up to ``pad`` pixels (edge-padded): DrQ's augmentation."""
-    b, n, c, s, _ = images.shape
+    """(B, N, 3, H, W) -> the same, each image shifted by up to ``pad`` pixels (edge-padded): DrQ's augmentation."""
+    b, n, c, h, w = images.shape
     x = F.pad(images.flatten(0, 1), (pad,) * 4, mode="replicate")
     dx, dy = torch.randint(0, 2 * pad + 1, (2, b * n)).tolist()
-    out = torch.stack([x[i, :, dy[i]:dy[i] + s, dx[i]:dx[i] + s] for i in range(b * n)])
-    return out.view(b, n, c, s, s)
+    out = torch.stack([x[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b * n)])
+    return out.view(b, n, c, h, w)
 
 
 class PrefixCache(NamedTuple):

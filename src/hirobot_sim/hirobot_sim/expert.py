@@ -360,6 +360,7 @@ SHELF_STOP = (0.74, 0.0, 0.0)     # base pose in front of the shelf
 TABLE_STOP = (-0.47, 0.0, np.pi)  # base pose at the checkout table
 BASKET_PICK, BASKET_PUT = "pick up the basket", "put the basket on the table"  # the grocery checkout
 DRIVE_STOPS = {"go to the shelf": SHELF_STOP, "go to the table": TABLE_STOP}  # drive command -> where it ends
+SKILL_STOPS = {BASKET_PICK: TABLE_STOP, BASKET_PUT: TABLE_STOP}  # skills done at one stop only -> that stop
 
 
 def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:

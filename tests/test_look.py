@@ -1,0 +1,143 @@
+"""The look at the grocery shelf on arrival (hirobot_high.look): its rendered views hold the truth of what
+MuJoCo shows, training runs end to end, the shipped look sees held-out shelves, and the runner then
+picks only what it saw and has not put in the basket since."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from hirobot_high import look as look_mod  # noqa: E402
+from hirobot_high.configuration_hi_vlm import OVERVIEW_CAMERA  # noqa: E402
+from hirobot_high.data import domain_pick_labels  # noqa: E402
+from hirobot_high.vision_pretrain import auc, start_state  # noqa: E402
+from hirobot_sim.expert import SHELF_STOP, pick_label, pose_at  # noqa: E402
+from hirobot_sim.world import World  # noqa: E402
+
+SPEC = look_mod.LOOKS["grocery"]
+LABELS = sorted(domain_pick_labels("grocery"))
+
+
+def test_still_there_is_what_was_seen_less_what_was_put_in_the_basket_since_the_drive():
+    seen = {"pick up the juice", "pick up the water", "pick up the chips"}
+    still = look_mod.still_there
+    assert still(seen, ["go to the shelf"], SPEC) == seen
+    assert still(seen, ["go to the shelf", "pick up the juice"], SPEC) == seen  # picked, not yet put away
+    assert still(seen, ["go to the shelf", "pick up the juice", "put the juice in the basket", "pick up the chips"],
+                 SPEC) == {"pick up the water", "pick up the chips"}
+    # a put before the latest drive to the shelf was seen gone at that look already
+    assert still(seen, ["put the water in the basket", "go to the table", "go to the shelf"], SPEC) == seen
+    assert still(seen, ["put the basket on the table"], SPEC) == seen  # not an item
+
+
+def test_a_look_view_stands_at_the_stop_with_exactly_the_items_it_names_on_the_shelf():
+    world = World("grocery", look_mod.FIRST_SEED + 3)
+    start = start_state(world)
+    rng = np.random.default_rng(0)
+    on_shelf = in_basket = 0
+    for _ in range(12):
+        there = look_mod.look_view(world, rng, start, SPEC)
+        assert pose_at(world.base_pose(), SHELF_STOP, 0.1, 0.2)
+        for o in world.layout.objects:
+            if o.id in there:
+                assert np.linalg.norm(world.position(o.id)[:2] - np.array(o.pos[:2])) < 0.03, o.id
+                on_shelf += 1
+            else:
+                assert world.in_container(o.id, "basket"), (o.id, world.position(o.id))
+                in_basket += 1
+    assert on_shelf and in_basket
+    image = look_mod.look_image(world.render(OVERVIEW_CAMERA["grocery"]), SPEC)
+    top, bottom, left, right = SPEC.crop
+    assert image.shape == (3, bottom - top, right - left) and image.dtype == np.uint8
+    world.close()
+
+
+def test_the_look_trains_end_to_end_and_reloads_bit_exactly(tmp_path, monkeypatch):
+    monkeypatch.setattr(look_mod, "SHARD_LAYOUTS", 1)  # two shards: one to train, one held out
+    scenes, out = tmp_path / "scenes", tmp_path / "look"
+    assert look_mod.main(["render", "--out", str(scenes), "--layouts", "2", "--views", "3", "--workers", "1"]) == 0
+    info, train, held = look_mod.load_scenes(scenes)
+    assert info["labels"] == LABELS and len(train) == 1 and len(held) == 1 and train[0]["images"].shape[0] == 3
+    world = World("grocery", look_mod.FIRST_SEED)
+    kinds = {LABELS.index(pick_label(world.layout, o.id)) for o in world.layout.objects}
+    world.close()
+    assert set(np.nonzero(train[0]["target"].max(0))[0]) <= kinds  # only the layout's own items are ever there
+    assert look_mod.main(["train", "--scenes", str(scenes), "--out", str(out), "--steps", "3", "--batch-size", "2",
+                          "--config", '{"widths": [8, 8, 8, 8]}']) == 0
+    a, meta = look_mod.load_look(out)
+    b, _ = look_mod.load_look(out)
+    assert meta["domain"] == "grocery" and tuple(a.cfg.crop) == SPEC.crop
+    # the EMA weights carry the batch norms' statistics of training, not their initial 0 / 1
+    norms = [m for m in a.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert norms and all(m.running_mean.abs().sum() > 0 and not torch.equal(m.running_var, torch.ones_like(m.running_var))
+                         for m in norms)
+    x = torch.from_numpy(held[0]["images"]).float() / 255.0
+    assert torch.equal(a.logits(x), b.logits(x)) and a.logits(x).shape == (len(x), len(LABELS))
+
+
+def test_a_missing_or_foreign_look_fails_clearly(tmp_path):
+    from hirobot_common.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="no look checkpoint"):
+        look_mod.Look(tmp_path, "grocery")
+    with pytest.raises(SystemExit, match="no rendered looks"):
+        look_mod.main(["train", "--scenes", str(tmp_path), "--out", str(tmp_path / "o")])
+    with pytest.raises(ValueError, match="for domain 'grocery', not 'sandwich'"):
+        look_mod.Look("checkpoints/look_grocery", "sandwich")
+    (tmp_path / "labels.json").write_text(json.dumps({"domain": "grocery", "labels": LABELS, "crop": SPEC.crop}))
+    for first in (look_mod.FIRST_SEED, look_mod.FIRST_SEED + look_mod.SHARD_LAYOUTS):
+        (tmp_path / f"grocery_{first}.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(SystemExit, match="grocery_600000.npz cannot be read.*render"):
+        look_mod.load_scenes(tmp_path)
+
+
+def held_out_looks(seeds) -> tuple[list, np.ndarray]:
+    """Overview images at the shelf stop of held-out layouts (the evaluation's seeds), each with a random
+    share of its items in the basket, and (N, K) whether each item kind is on the shelf."""
+    rng = np.random.default_rng(1)
+    images, truth = [], []
+    for seed in seeds:
+        world = World("grocery", seed)
+        there = look_mod.look_view(world, rng, start_state(world), SPEC)
+        images.append(world.render(OVERVIEW_CAMERA["grocery"]))
+        truth.append([any(pick_label(world.layout, o) == label for o in there) for label in LABELS])
+        world.close()
+    return images, np.array(truth)
+
+
+def test_the_shipped_look_sees_which_items_held_out_shelves_hold():
+    look = look_mod.Look("checkpoints/look_grocery", "grocery")
+    images, truth = held_out_looks(range(1000, 1040))
+    p = np.array([[look.see(image)[label] for label in LABELS] for image in images])
+    assert auc(p.ravel(), truth.ravel()) > 0.95
+    assert ((p > 0.5) == truth).mean() > 0.9
+
+
+def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
+    """With the base at the shelf stop, a drink due ("get all the drinks"): every pick the runner asks for
+    is of an item the look saw there, and once one is in the basket its pick is no longer afforded."""
+    from hirobot_high.policy import HighLevelRunner
+
+    runner = HighLevelRunner("checkpoints/high", "grocery", look="checkpoints/look_grocery")
+    images, _ = held_out_looks(range(1040, 1048))
+    for seed, image in zip(range(1040, 1048), images):
+        world = World("grocery", seed)
+        world.set_base_pose(*SHELF_STOP)
+        state = world.state()
+        world.close()
+        turns = [["user", "get all the drinks"], ["robot", "Sure, I'll get all the drinks."], ["command", "go to the shelf"]]
+        d = runner.decide(image, turns, state=state, holding=False)
+        seen = set(runner.look.seen)
+        assert seen == {label for label, p in runner.look.see(image).items() if p > runner.look.threshold}
+        assert not d.command.startswith("pick up the ") or d.command in seen | {"pick up the basket"}
+        if d.command in seen:  # picked and put away: not again
+            item = d.command[len("pick up the "):]
+            turns += [["command", d.command], ["command", f"put the {item} in the basket"]]
+            again = runner.decide(image, turns, state=state, holding=False).command
+            assert again != d.command and (not again.startswith("pick up the ") or again in seen | {"pick up the basket"})

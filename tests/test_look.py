@@ -141,3 +141,19 @@ def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
             turns += [["command", d.command], ["command", f"put the {item} in the basket"]]
             again = runner.decide(image, turns, state=state, holding=False).command
             assert again != d.command and (not again.startswith("pick up the ") or again in seen | {"pick up the basket"})
+
+
+def test_tuning_counts_the_looks_errors_on_a_closed_loop_arrival():
+    """look tune: the real closed loop (oracle commands, the shipped low level) drives to the shelf, and
+    at each threshold the items there not seen and those seen not there are counted against the layout;
+    a higher threshold sees no more."""
+    from hirobot_sim.scene import sample_layout
+
+    kinds = {pick_label(sample_layout("grocery", 100), o.id) for o in sample_layout("grocery", 100).objects}
+    arrivals, errors = look_mod.tune("checkpoints/look_grocery", "grocery", [100])
+    assert arrivals == 1
+    missed = [errors[th][0] for th in sorted(errors)]
+    phantom = [errors[th][1] for th in sorted(errors)]
+    assert missed == sorted(missed) and phantom == sorted(phantom, reverse=True)
+    assert max(missed) <= len(kinds) and max(phantom) <= len(LABELS) - len(kinds)
+    assert missed[-1] + phantom[-1] < len(LABELS) / 2  # mostly seen right

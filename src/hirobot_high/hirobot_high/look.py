@@ -12,6 +12,7 @@ kinds are there, and the runner keeps that list less the items put in the basket
 
   python -m hirobot_high.look render --out look_scenes --layouts 3000 --workers 2
   python -m hirobot_high.look train --scenes look_scenes --out checkpoints/look_grocery
+  python -m hirobot_high.look tune --look checkpoints/look_grocery --first-seed 100 --layouts 30 --write
 """
 
 from __future__ import annotations
@@ -288,6 +289,41 @@ class Look:
         return None if self.seen is None else still_there(self.seen, issued, self.spec)
 
 
+def arrival_frames(domain: str, seeds) -> tuple[list, np.ndarray]:
+    """The overview image of the first closed-loop decision with the base at the look's stop (oracle
+    commands, the shipped low level) for each seed that gets there, and (N, K) the truth: which of the
+    domain's pick labels have an item on the shelf then."""
+    from hirobot_sim.expert import DRIVE_STOPS, pick_label, pose_at
+    from hirobot_sim.scene import sample_layout
+
+    from . import closed_loop
+    from .data import domain_pick_labels
+
+    stop, labels = DRIVE_STOPS[LOOKS[domain].drive], sorted(domain_pick_labels(domain))
+    images, truth = [], []
+    for seed in seeds:
+        layout, first = sample_layout(domain, seed), []
+
+        def on_decision(image, state, *_):
+            if not first and pose_at(state[-3:], stop):
+                first.append(image)
+        scenario = closed_loop.scenarios(domain, layout)[0]["name"]
+        closed_loop.run_episode(domain, "oracle", scenario, seed, max_seconds=15, on_decision=on_decision)
+        if first:  # nothing is taken before the first arrival: every item of the layout is there
+            images.append(first[0])
+            truth.append([any(pick_label(layout, o.id) == label for o in layout.objects) for label in labels])
+        print(f"seed {seed}: {'arrived' if first else 'did not arrive in 15 s'}", file=sys.stderr, flush=True)
+    return images, np.array(truth, dtype=bool).reshape(len(images), len(labels))
+
+
+def tune(path, domain: str, seeds, thresholds=(0.05, 0.1, 0.2, 0.3, 0.5)) -> tuple[int, dict]:
+    """(arrivals, {threshold: (items there not seen, items seen not there)}) on the closed loop's arrivals."""
+    look = Look(path, domain)
+    images, truth = arrival_frames(domain, seeds)
+    p = np.array([[look.see(image)[label] for label in look.labels] for image in images]).reshape(truth.shape)
+    return len(images), {th: (int(((p <= th) & truth).sum()), int(((p > th) & ~truth).sum())) for th in thresholds}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -305,7 +341,29 @@ def main(argv=None) -> int:
     t.add_argument("--config", default="{}", help="JSON overrides of LookConfig fields")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=0)
+    u = sub.add_parser("tune", help="its threshold, on closed-loop arrivals of training layouts")
+    u.add_argument("--look", required=True)
+    u.add_argument("--domain", default="grocery", choices=sorted(LOOKS))
+    u.add_argument("--first-seed", type=int, default=100, help="training layouts (0-299), not the evaluation's 1000+")
+    u.add_argument("--layouts", type=int, default=30)
+    u.add_argument("--write", action="store_true", help="store the threshold with the fewest errors in the checkpoint's meta")
     args = ap.parse_args(argv)
+    if args.cmd == "tune":
+        seeds = range(args.first_seed, args.first_seed + args.layouts)
+        arrivals, errors = tune(args.look, args.domain, seeds)
+        print(f"{arrivals} of {len(seeds)} layouts arrived at the stop")
+        for th, (missed, phantom) in errors.items():
+            print(f"threshold {th}: {missed} items there not seen, {phantom} seen not there")
+        # the fewest errors; of equals the highest threshold, the one nearest a calibrated 0.5
+        best = min(errors, key=lambda th: (sum(errors[th]), -th))
+        if args.write:
+            config = pathlib.Path(args.look) / "config.json"
+            doc = json.loads(config.read_text())
+            doc["meta"].update(threshold=best, threshold_errors={str(th): e for th, e in errors.items()},
+                               threshold_seeds=[seeds.start, seeds.stop - 1], threshold_arrivals=arrivals)
+            config.write_text(json.dumps(doc, indent=2))
+            print(f"threshold {best} written to {config}")
+        return 0
     if args.cmd == "render":
         render(args.out, args.domain, args.layouts, args.views, args.workers)
         return 0

@@ -36,6 +36,32 @@ def test_still_there_is_what_was_seen_less_what_was_put_in_the_basket_since_the_
     assert still(seen, ["put the basket on the table"], SPEC) == seen  # not an item
 
 
+def test_the_look_is_taken_on_arrival_and_kept_until_a_new_task():
+    """Look.update looks only while the latest command is the drive to the shelf and the base stands at
+    its stop; after that what it saw is kept (the arms then hide the shelf), less what was put away;
+    nothing issued: a new task."""
+    look = look_mod.Look("checkpoints/look_grocery", "grocery")
+    world = World("grocery", 1003)
+    start = start_state(world)
+    rng = np.random.default_rng(3)
+    views = []
+    for _ in range(2):
+        look_mod.look_view(world, rng, start, SPEC)
+        views.append(world.render(OVERVIEW_CAMERA["grocery"]))
+    world.close()
+    at_stop, short = np.concatenate([np.zeros(14), SHELF_STOP]), np.concatenate([np.zeros(14), [0.4, 0.0, 0.0]])
+    first, second = views
+    assert look.update(first, ["go to the shelf"], short) is None  # not there yet
+    seen = look.update(first, ["go to the shelf"], at_stop)
+    assert seen == look.observe(first) and seen
+    assert look.update(second, ["go to the shelf", "pick up the juice"], at_stop) == seen  # kept
+    assert look.update(second, ["go to the shelf"], None) == seen  # no state: not known to be there
+    taken = sorted(seen)[0]
+    thing = taken[len("pick up the "):]
+    assert look.update(second, ["go to the shelf", taken, f"put the {thing} in the basket"], at_stop) == seen - {taken}
+    assert look.update(second, [], at_stop) is None  # a new task
+
+
 def test_a_look_view_stands_at_the_stop_with_exactly_the_items_it_names_on_the_shelf():
     world = World("grocery", look_mod.FIRST_SEED + 3)
     start = start_state(world)
@@ -121,11 +147,14 @@ def test_the_shipped_look_sees_which_items_held_out_shelves_hold():
 
 def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
     """With the base at the shelf stop, a drink due ("get all the drinks"): every pick the runner asks for
-    is of an item the look saw there, and once one is in the basket its pick is no longer afforded."""
+    is of an item the look saw there, and once one is in the basket its pick is no longer afforded.
+    Without the look the same VLM asks for a drink the look did not see (the juice, in 4 of these 8)."""
     from hirobot_high.policy import HighLevelRunner
 
     runner = HighLevelRunner("checkpoints/high", "grocery", look="checkpoints/look_grocery")
+    blind = HighLevelRunner("checkpoints/high", "grocery")
     images, _ = held_out_looks(range(1040, 1048))
+    unseen_picks = 0
     for seed, image in zip(range(1040, 1048), images):
         world = World("grocery", seed)
         world.set_base_pose(*SHELF_STOP)
@@ -134,6 +163,7 @@ def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
         turns = [["user", "get all the drinks"], ["robot", "Sure, I'll get all the drinks."], ["command", "go to the shelf"]]
         d = runner.decide(image, turns, state=state, holding=False)
         seen = set(runner.look.seen)
+        unseen_picks += blind.decide(image, turns, state=state, holding=False).command not in seen
         assert seen == {label for label, p in runner.look.see(image).items() if p > runner.look.threshold}
         assert not d.command.startswith("pick up the ") or d.command in seen | {"pick up the basket"}
         if d.command in seen:  # picked and put away: not again
@@ -141,6 +171,7 @@ def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
             turns += [["command", d.command], ["command", f"put the {item} in the basket"]]
             again = runner.decide(image, turns, state=state, holding=False).command
             assert again != d.command and (not again.startswith("pick up the ") or again in seen | {"pick up the basket"})
+    assert unseen_picks
 
 
 def test_tuning_counts_the_looks_errors_on_a_closed_loop_arrival():

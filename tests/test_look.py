@@ -24,21 +24,9 @@ SPEC = look_mod.LOOKS["grocery"]
 LABELS = sorted(domain_pick_labels("grocery"))
 
 
-def test_still_there_is_what_was_seen_less_what_was_put_in_the_basket_since_the_drive():
-    seen = {"pick up the juice", "pick up the water", "pick up the chips"}
-    still = look_mod.still_there
-    assert still(seen, ["go to the shelf"], SPEC) == seen
-    assert still(seen, ["go to the shelf", "pick up the juice"], SPEC) == seen  # picked, not yet put away
-    assert still(seen, ["go to the shelf", "pick up the juice", "put the juice in the basket", "pick up the chips"],
-                 SPEC) == {"pick up the water", "pick up the chips"}
-    # a put before the latest drive to the shelf was seen gone at that look already
-    assert still(seen, ["put the water in the basket", "go to the table", "go to the shelf"], SPEC) == seen
-    assert still(seen, ["put the basket on the table"], SPEC) == seen  # not an item
-
-
 def test_the_look_is_taken_on_arrival_and_kept_until_a_new_task():
     """Look.update looks only while the latest command is the drive to the shelf and the base stands at
-    its stop; after that what it saw is kept (the arms then hide the shelf), less what was put away;
+    its stop; after that what it saw is kept (the arms then hide the shelf), puts or not (one may miss);
     nothing issued: a new task."""
     look = look_mod.Look("checkpoints/look_grocery", "grocery")
     world = World("grocery", 1003)
@@ -58,7 +46,7 @@ def test_the_look_is_taken_on_arrival_and_kept_until_a_new_task():
     assert look.update(second, ["go to the shelf"], None) == seen  # no state: not known to be there
     taken = sorted(seen)[0]
     thing = taken[len("pick up the "):]
-    assert look.update(second, ["go to the shelf", taken, f"put the {thing} in the basket"], at_stop) == seen - {taken}
+    assert look.update(second, ["go to the shelf", taken, f"put the {thing} in the basket"], at_stop) == seen
     assert look.update(second, [], at_stop) is None  # a new task
 
 
@@ -147,8 +135,8 @@ def test_the_shipped_look_sees_which_items_held_out_shelves_hold():
 
 def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
     """With the base at the shelf stop, a drink due ("get all the drinks"): every pick the runner asks for
-    is of an item the look saw there, and once one is in the basket its pick is no longer afforded.
-    Without the look the same VLM asks for a drink the look did not see (the juice, in 4 of these 8)."""
+    is of an item the look saw there, then too once one is in the basket. Without the look the same VLM
+    asks for a drink the look did not see (the juice, in 4 of these 8)."""
     from hirobot_high.policy import HighLevelRunner
 
     runner = HighLevelRunner("checkpoints/high", "grocery", look="checkpoints/look_grocery")
@@ -166,11 +154,11 @@ def test_the_runner_picks_only_what_the_look_saw_and_has_not_put_away():
         unseen_picks += blind.decide(image, turns, state=state, holding=False).command not in seen
         assert seen == {label for label, p in runner.look.see(image).items() if p > runner.look.threshold}
         assert not d.command.startswith("pick up the ") or d.command in seen | {"pick up the basket"}
-        if d.command in seen:  # picked and put away: not again
+        if d.command in seen:  # picked and put away: still only what the look saw
             item = d.command[len("pick up the "):]
             turns += [["command", d.command], ["command", f"put the {item} in the basket"]]
             again = runner.decide(image, turns, state=state, holding=False).command
-            assert again != d.command and (not again.startswith("pick up the ") or again in seen | {"pick up the basket"})
+            assert not again.startswith("pick up the ") or again in seen | {"pick up the basket"}
     assert unseen_picks
 
 

@@ -7,8 +7,9 @@ commonest wrong command in the grocery closed loop (667 of 2250 decisions after 
 when the base arrives the robot looks once at the shelf's part of the base camera at its full
 resolution (``LookSpec.crop``; the wrist cameras, at home, show the items cut off at their lower edge):
 a small net (``LookNet``, from scratch, on views rendered with the simulator's truth) says which
-kinds are there, and the runner keeps that list less the items put in the basket since
-(``still_there``; HighLevelRunner ``look``): a pick of anything else is not afforded.
+kinds are there, and the runner affords no pick of any other (HighLevelRunner ``look``). What has been
+taken since is the VLM's to know, from its history: the list is not cut by the puts sent, since a put
+that misses leaves its item to pick again (in the closed loop, cutting them cost 253 decisions).
 
   python -m hirobot_high.look render --out look_scenes --layouts 3000 --workers 2
   python -m hirobot_high.look train --scenes look_scenes --out checkpoints/look_grocery
@@ -38,12 +39,11 @@ from .vision_pretrain import Scenes, evaluate_scenes, put_in_basket, start_state
 class LookSpec:
     drive: str             # the drive at whose end the robot looks (its stop: hirobot_sim.expert.DRIVE_STOPS)
     crop: tuple            # (top, bottom, left, right) of the overview camera's 224 x 224 image: the shelf
-    container: str         # where the task puts what it takes ("put the juice in the basket")
 
 
 # the shelf's items lie in rows ~60-95 of the base camera at the stop; the margin keeps them in view
 # across the arrival tolerance (5 cm, 0.1 rad)
-LOOKS = {"grocery": LookSpec("go to the shelf", (40, 112, 8, 216), "basket")}
+LOOKS = {"grocery": LookSpec("go to the shelf", (40, 112, 8, 216))}
 FIRST_SEED = 600_000       # rendered layouts: never a demo's (0...), a held-out one's (1000...) or vision_pretrain's
 SHARD_LAYOUTS = 50         # layouts per file: the unit of resuming; the last shard is held out
 # the views around the look: the base within the drive's arrival tolerance (pose_at: 5 cm, 0.1 rad),
@@ -119,16 +119,6 @@ def look_image(image, spec: LookSpec) -> np.ndarray:
         image = cv2.resize(image, (224, 224), interpolation=cv2.INTER_AREA)
     top, bottom, left, right = spec.crop
     return image[top:bottom, left:right].transpose(2, 0, 1).copy()
-
-
-def still_there(seen: set, issued, spec: LookSpec) -> set:
-    """The picks of ``seen`` (looked at when the drive ended) less those of the items whose put into the
-    container has been issued since the latest drive of the look (oldest first): taken from the shelf."""
-    drives = [i for i, c in enumerate(issued) if c == spec.drive]
-    since = issued[drives[-1] + 1:] if drives else issued
-    suffix = f" in the {spec.container}"
-    taken = {c[len("put the "):-len(suffix)] for c in since if c.startswith("put the ") and c.endswith(suffix)}
-    return {pick for pick in seen if not any(pick == f"pick up the {thing}" for thing in taken)}
 
 
 # --- rendered views ----------------------------------------------------------------------------------
@@ -274,8 +264,8 @@ class Look:
 
     def update(self, image, issued, state) -> set | None:
         """Looks at the overview ``image`` while the latest command ``issued`` is the look's drive and the
-        base (``state``'s last three: x, y, yaw) stands at its stop; returns the picks still there
-        (``still_there``), None before the first look. Nothing issued yet: a new task, nothing seen."""
+        base (``state``'s last three: x, y, yaw) stands at its stop; returns the picks seen at the latest
+        look, None before the first. Nothing issued yet: a new task, nothing seen."""
         from hirobot_sim.expert import DRIVE_STOPS, pose_at
 
         if not len(issued):
@@ -286,7 +276,7 @@ class Look:
                    and np.isfinite(state).all() and bool(pose_at(state[-3:], DRIVE_STOPS[self.spec.drive])))
         if arrived and image is not None:
             self.observe(image)
-        return None if self.seen is None else still_there(self.seen, issued, self.spec)
+        return self.seen
 
 
 def arrival_frames(domain: str, seeds) -> tuple[list, np.ndarray]:

@@ -219,7 +219,7 @@ class HighLevelRunner:
     (``drive_allows``, from the joint state's base pose: grocery). ``place_gate``: no basket skill away
     from the checkout table (``place_allows``: grocery).
     ``look``: a look checkpoint of the domain (look.py: the overview camera's shelf, at full resolution,
-    when the base arrives there); then no pick of an item it did not see there, or has put away since
+    when the base arrives there); then no pick of an item it did not see there
     (``look_threshold``: None, the look checkpoint's).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).

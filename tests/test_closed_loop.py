@@ -4,14 +4,19 @@ method whose outcomes are known in advance."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 
 from conftest import ROOT, run_hirobot
 from hirobot_high.closed_loop import done_from_world, markdown, scenarios, summarize, task_progress
+from hirobot_high.compare import episodes, paired, wrong_commands
 from hirobot_high.intent import HOME, acceptable_commands, choice_specs
 from hirobot_low.policy import PICK_RETRY_SECONDS
-from hirobot_sim.expert import SHELF_STOP, run_task
+from hirobot_sim.catalog import kinds
+from hirobot_sim.expert import SHELF_STOP, pick_label, run_task
+from hirobot_sim.scene import sample_layout
 from hirobot_sim.tasks import make_task, score_world
 from hirobot_sim.world import World
 
@@ -217,3 +222,41 @@ def test_an_episode_repeats_whether_its_worker_built_the_models_for_it_or_had_th
     again, cached = executed_chunks()     # the same episode with both models cached
     assert first["predictions"] == again["predictions"]
     assert built.shape == cached.shape and len(built) >= 5 and np.array_equal(built, cached)
+
+
+def test_paired_comparison_matches_episodes_and_names_the_wrong_commands(tmp_path):
+    layout = sample_layout("grocery", 1000)
+    present = [pick_label(layout, o.id) for o in layout.objects]
+    absent = next(f"pick up the {k.name}" for k in kinds("grocery", "item") if f"pick up the {k.name}" not in present)
+
+    def row(method, scenario, seed, progress, ia, wrong=()):
+        predictions = [{"t": 0.0, "command": c, "ok": False, "after": "", "expected": e} for c, e in wrong]
+        return {"domain": "grocery", "method": method, "scenario": scenario, "seed": seed,
+                "progress": progress, "violations": 0, "ia": ia, "predictions": predictions}
+
+    a_rows = [row("a", "negative", 1000, 0.5, 0.9, [(absent, [present[0]]), (HOME, [present[0]])]),
+              row("a", "negative", 1001, 0.5, 0.8), row("a", "addition", 1000, 1.0, None),
+              row("a", "addition", 1002, 1.0, 1.0)]  # b never ran seed 1002: not paired
+    b_rows = [row("b", "negative", 1000, 0.0, 0.5, [(present[1], [present[0]]), (present[0], ["go to the checkout table"])]),
+              row("b", "negative", 1001, 0.5, 1.0), row("b", "addition", 1000, 0.5, 0.5)]
+    a, b = episodes(a_rows, "a"), episodes(b_rows, "b")
+    tp = paired(a, b, "progress")
+    assert (tp["n"], tp["better"], tp["worse"]) == (3, 2, 0) and abs(tp["mean"] - 1 / 3) < 1e-9
+    ia = paired(a, b, "ia")  # the addition's IA is None on one side: left out
+    assert ia["n"] == 2 and abs(ia["mean"] - 0.1) < 1e-9 and ia["better"] == 1 and ia["worse"] == 1
+    assert abs(ia["se"] - np.std([0.4, -0.2], ddof=1) / np.sqrt(2)) < 1e-9
+    assert paired(a, b, "progress", "addition") == {"n": 1, "mean": 0.5, "se": None, "better": 1, "worse": 0}
+    assert wrong_commands(a) == {"pick of an object not in the scene": 1, "home while something was due": 1}
+    assert wrong_commands(b) == {"pick of another object than those due": 1, "pick where none was due": 1}
+
+    path = tmp_path / "results.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in a_rows + b_rows))
+    out = subprocess.run([sys.executable, "-m", "hirobot_high.compare", f"{path}:a", f"{path}:b", "--domain", "grocery"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "paired over 3 episodes" in out.stdout and "| negative | 2 | +0.100 ± 0.300 (1+ 1-) | +0.250 ± 0.250 (1+ 0-) |" in out.stdout
+    with path.open("a") as f:
+        f.write('{"domain": "grocery", "method": "a", "sce')  # a run cut off mid-write
+    out = subprocess.run([sys.executable, "-m", "hirobot_high.compare", f"{path}:a", f"{path}:b"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and f"{path}:8: not a JSON row" in out.stderr, out.stderr

@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from hirobot_high import look as look_mod  # noqa: E402
 from hirobot_high.configuration_hi_vlm import OVERVIEW_CAMERA  # noqa: E402
 from hirobot_high.data import domain_pick_labels  # noqa: E402
-from hirobot_high.vision_pretrain import auc, start_state  # noqa: E402
+from hirobot_high.vision_pretrain import auc, put_in_basket, start_state  # noqa: E402
 from hirobot_sim.expert import SHELF_STOP, pick_label, pose_at  # noqa: E402
 from hirobot_sim.world import World  # noqa: E402
 
@@ -24,30 +24,35 @@ SPEC = look_mod.LOOKS["grocery"]
 LABELS = sorted(domain_pick_labels("grocery"))
 
 
-def test_the_look_is_taken_on_arrival_and_kept_until_a_new_task():
-    """Look.update looks only while the latest command is the drive to the shelf and the base stands at
-    its stop; after that what it saw is kept (the arms then hide the shelf), puts or not (one may miss);
-    nothing issued: a new task."""
+def test_the_look_is_taken_on_arrival_and_an_item_put_leaves_it_once_a_look_confirms_it_gone():
+    """Look.update looks while the latest command is the drive to the shelf and the base stands at its
+    stop, and keeps what it saw (the arms then hide the shelf); an item whose put was sent leaves the
+    list when a look at the stop with the gripper empty no longer sees it, and comes back if a later one
+    does (a put that missed); nothing issued: a new task."""
     look = look_mod.Look("checkpoints/look_grocery", "grocery")
     world = World("grocery", 1003)
-    start = start_state(world)
-    rng = np.random.default_rng(3)
-    views = []
-    for _ in range(2):
-        look_mod.look_view(world, rng, start, SPEC)
-        views.append(world.render(OVERVIEW_CAMERA["grocery"]))
-    world.close()
+    there = look_mod.look_view(world, np.random.default_rng(3), start_state(world), SPEC)
+    before = world.render(OVERVIEW_CAMERA["grocery"])
     at_stop, short = np.concatenate([np.zeros(14), SHELF_STOP]), np.concatenate([np.zeros(14), [0.4, 0.0, 0.0]])
-    first, second = views
-    assert look.update(first, ["go to the shelf"], short) is None  # not there yet
-    seen = look.update(first, ["go to the shelf"], at_stop)
-    assert seen == look.observe(first) and seen
-    assert look.update(second, ["go to the shelf", "pick up the juice"], at_stop) == seen  # kept
-    assert look.update(second, ["go to the shelf"], None) == seen  # no state: not known to be there
-    taken = sorted(seen)[0]
-    thing = taken[len("pick up the "):]
-    assert look.update(second, ["go to the shelf", taken, f"put the {thing} in the basket"], at_stop) == seen
-    assert look.update(second, [], at_stop) is None  # a new task
+    drive = SPEC.drive
+    assert look.update(before, [drive], short) is None  # not there yet
+    seen = look.update(before, [drive], at_stop)
+    assert seen == look.observe(before) and len(seen) >= 2
+    taken = next(o for o in sorted(there) if pick_label(world.layout, o) in seen)
+    pick = pick_label(world.layout, taken)
+    put_in_basket(world, [taken])
+    after = world.render(OVERVIEW_CAMERA["grocery"])
+    world.close()
+    assert look.update(after, [drive, "pick up the juice"], at_stop, holding=False) == seen  # no put sent: kept
+    issued = [drive, pick, f"put the {pick[len('pick up the '):]} in the basket"]
+    assert look.update(after, issued, at_stop, holding=True) == seen  # the put under way: the item is in the hand
+    assert look.update(after, issued, at_stop, holding=None) == seen  # no gripper reading: nothing confirmed
+    assert look.update(after, issued, at_stop, holding=False) == seen - {pick}
+    assert look.update(before, issued, short, holding=False) == seen - {pick}  # away from the stop: the verdict stays
+    assert look.update(before, issued, at_stop, holding=False) == seen  # back on the shelf: to pick again
+    assert look.update(after, issued + [drive], at_stop) == look.observe(after)  # a new drive there: a new look
+    assert look.update(after, [drive], None) == look.seen  # no state: not known to be there
+    assert look.update(after, [], at_stop) is None  # a new task
 
 
 def test_a_look_view_stands_at_the_stop_with_exactly_the_items_it_names_on_the_shelf():

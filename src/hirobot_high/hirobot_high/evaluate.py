@@ -48,9 +48,11 @@ def make_policy(method: str, checkpoint: str | None, domain: str, affordances: b
                            grip_gate=grip_gate, drive_gate=drive_gate, look=look, place_gate=place_gate)
 
 
-def look_as_arrived(policy, ep, domain: str, frame: int) -> None:
-    """What the policy's look (if any) has seen at demo ``frame``: the look at the first frame where the
-    base stood at the look's stop, if that came by then, as the runner takes it on arrival; else nothing."""
+def look_as_arrived(policy, ep, domain: str, frame: int, done=(), gripper_feedback: bool = True) -> None:
+    """What the policy's look (if any) has seen by demo ``frame``, as the runner takes it: the look at the
+    first frame where the base stood at the look's stop, if that came by then, else nothing; and once
+    the base has left the stop, the puts of ``done`` confirmed at the last frame there (the demos leave
+    it with the gripper empty; without the gripper's reading the runner confirms nothing)."""
     look = getattr(policy, "look", None)
     if look is None:
         return
@@ -58,9 +60,12 @@ def look_as_arrived(policy, ep, domain: str, frame: int) -> None:
 
     look.seen = None
     stop = DRIVE_STOPS[look.spec.drive]
-    arrived = next((f for f in range(frame + 1) if pose_at(frame_state(ep, f)[-3:], stop)), None)
-    if arrived is not None:
-        look.observe(ep.images[OVERVIEW_CAMERA[domain]][arrived])
+    there = [f for f in range(frame + 1) if pose_at(frame_state(ep, f)[-3:], stop)]
+    images = ep.images[OVERVIEW_CAMERA[domain]]
+    if there:
+        look.observe(images[there[0]])
+    if there and there[-1] < frame and gripper_feedback and list(done):
+        look.update(images[there[-1]], list(done), frame_state(ep, there[-1]), holding=False)
 
 
 def frame_in(ep, segment) -> int:
@@ -123,7 +128,7 @@ def evaluate_synthetic(policy, demos, domain: str, episodes: int = 20, seed: int
         layout = sample_layout(domain, ep.seed)
         images = ep.images[OVERVIEW_CAMERA[domain]]
         for ex in build_examples([ep], Generator(seed=seed + i), evaluation=True, per_segment=1, seed=seed + i):
-            look_as_arrived(policy, ep, domain, ex.frame)
+            look_as_arrived(policy, ep, domain, ex.frame, ex.done, gripper_feedback)
             d = policy.decide(images[ex.frame], ex.turns, state=frame_state(ep, ex.frame),
                               holding=gripper_reading(layout, ex.done, gripper_feedback))
             rows.append({"scenario": ex.scenario, "follows": ex.follows, "since": ex.since,
@@ -155,7 +160,7 @@ def evaluate_handwritten(policy, demos, domain: str, path=HANDWRITTEN, gripper_f
         turns = [["user", item["said"][0]]]
         d = policy.decide(frames[start], turns, state=frame_state(ep, start),
                           holding=gripper_reading(layout, [], gripper_feedback))
-        look_as_arrived(policy, ep, domain, now)
+        look_as_arrived(policy, ep, domain, now, done, gripper_feedback)
         holding = gripper_reading(layout, done, gripper_feedback)
         if d.utterance:
             turns.append(["robot", d.utterance])

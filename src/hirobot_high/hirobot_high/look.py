@@ -7,9 +7,10 @@ commonest wrong command in the grocery closed loop (667 of 2250 decisions after 
 when the base arrives the robot looks once at the shelf's part of the base camera at its full
 resolution (``LookSpec.crop``; the wrist cameras, at home, show the items cut off at their lower edge):
 a small net (``LookNet``, from scratch, on views rendered with the simulator's truth) says which
-kinds are there, and the runner affords no pick of any other (HighLevelRunner ``look``). What has been
-taken since is the VLM's to know, from its history: the list is not cut by the puts sent, since a put
-that misses leaves its item to pick again (in the closed loop, cutting them cost 253 decisions).
+kinds are there, and the runner affords no pick of any other (HighLevelRunner ``look``). An item whose
+put into the basket has been sent leaves the list only once a look confirms it gone from the shelf (the
+base still at the stop, the gripper empty): a put that misses may drop it back on the shelf, to pick
+again, and cutting every item put cost the closed loop 253 decisions.
 
   python -m hirobot_high.look render --out look_scenes --layouts 3000 --workers 2
   python -m hirobot_high.look train --scenes look_scenes --out checkpoints/look_grocery
@@ -39,11 +40,12 @@ from .vision_pretrain import Scenes, evaluate_scenes, put_in_basket, start_state
 class LookSpec:
     drive: str             # the drive at whose end the robot looks (its stop: hirobot_sim.expert.DRIVE_STOPS)
     crop: tuple            # (top, bottom, left, right) of the overview camera's 224 x 224 image: the shelf
+    container: str         # where the task puts what it takes ("put the juice in the basket")
 
 
 # the shelf's items lie in rows ~60-95 of the base camera at the stop; the margin keeps them in view
 # across the arrival tolerance (5 cm, 0.1 rad)
-LOOKS = {"grocery": LookSpec("go to the shelf", (40, 112, 8, 216))}
+LOOKS = {"grocery": LookSpec("go to the shelf", (40, 112, 8, 216), "basket")}
 FIRST_SEED = 600_000       # rendered layouts: never a demo's (0...), a held-out one's (1000...) or vision_pretrain's
 SHARD_LAYOUTS = 50         # layouts per file: the unit of resuming; the last shard is held out
 # the views around the look: the base within the drive's arrival tolerance (pose_at: 5 cm, 0.1 rad),
@@ -249,6 +251,7 @@ class Look:
         if tuple(self.model.cfg.crop) != tuple(self.spec.crop):
             raise ValueError(f"the look at {checkpoint} was trained on crop {self.model.cfg.crop}, not LOOKS' {self.spec.crop}")
         self.seen: set | None = None  # the picks seen at the latest look; None: not looked yet
+        self.gone: set = set()         # picks of seen whose put was sent, confirmed off the shelf since
 
     def see(self, image) -> dict:
         """(H, W, 3) uint8 overview camera -> {pick label: probability that its item is on the shelf}."""
@@ -260,23 +263,38 @@ class Look:
     def observe(self, image) -> set:
         """Look now: the picks whose items the overview ``image`` shows on the shelf, kept as what was seen."""
         self.seen = {label for label, p in self.see(image).items() if p > self.threshold}
+        self.gone = set()
         return self.seen
 
-    def update(self, image, issued, state) -> set | None:
+    def put_since(self, issued) -> set:
+        """The picks of the items whose put into the container was issued since the latest drive of the look."""
+        drives = [i for i, c in enumerate(issued) if c == self.spec.drive]
+        suffix = f" in the {self.spec.container}"
+        return {f"pick up the {c[len('put the '):-len(suffix)]}" for c in issued[drives[-1] + 1 if drives else 0:]
+                if c.startswith("put the ") and c.endswith(suffix)}
+
+    def update(self, image, issued, state, holding: bool | None = None) -> set | None:
         """Looks at the overview ``image`` while the latest command ``issued`` is the look's drive and the
-        base (``state``'s last three: x, y, yaw) stands at its stop; returns the picks seen at the latest
-        look, None before the first. Nothing issued yet: a new task, nothing seen."""
+        base (``state``'s last three: x, y, yaw) stands at its stop; returns the picks seen at that look
+        less those confirmed gone, None before the first look. An item's put sent, it is confirmed gone
+        (or back) by a look at each decision where the base still stands at the stop and the gripper
+        reports nothing held (``holding`` False: not during the put, whose item is in the hand); away
+        from the stop the latest verdict stays. Nothing issued yet: a new task, nothing seen."""
         from hirobot_sim.expert import DRIVE_STOPS, pose_at
 
         if not len(issued):
             self.seen = None
             return None
         state = None if state is None else np.asarray(state, np.float64).reshape(-1)
-        arrived = (issued[-1] == self.spec.drive and state is not None and len(state) >= 3
-                   and np.isfinite(state).all() and bool(pose_at(state[-3:], DRIVE_STOPS[self.spec.drive])))
-        if arrived and image is not None:
+        at_stop = (state is not None and len(state) >= 3 and np.isfinite(state).all()
+                   and bool(pose_at(state[-3:], DRIVE_STOPS[self.spec.drive])))
+        if at_stop and image is not None and issued[-1] == self.spec.drive:
             self.observe(image)
-        return self.seen
+        elif at_stop and image is not None and holding is False and self.seen is not None:
+            put = self.put_since(issued) & self.seen
+            now = self.see(image) if put else {}
+            self.gone = {pick for pick in put if now[pick] <= self.threshold}
+        return None if self.seen is None else self.seen - self.gone
 
 
 def arrival_frames(domain: str, seeds) -> tuple[list, np.ndarray]:

@@ -219,7 +219,7 @@ class HighLevelRunner:
     (``drive_allows``, from the joint state's base pose: grocery). ``place_gate``: no basket skill away
     from the checkout table (``place_allows``: grocery).
     ``look``: a look checkpoint of the domain (look.py: the overview camera's shelf, at full resolution,
-    when the base arrives there); then no pick of an item it did not see there
+    when the base arrives there); then no pick of an item it did not see there, or has seen gone since its put
     (``look_threshold``: None, the look checkpoint's).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
@@ -306,7 +306,7 @@ class HighLevelRunner:
         if self.place_gate:
             labels = place_allows(labels, state)
         if self.look is not None:
-            there = self.look.update(image, issued, state)
+            there = self.look.update(image, issued, state, holding)
             if there is not None:  # the pick under way stays, whatever the look said
                 labels = [label for label in labels if label not in self.look.labels or label in there
                           or (issued and label == issued[-1])]

@@ -17,6 +17,7 @@ import collections
 import functools
 import json
 import pathlib
+import signal
 import sys
 
 import numpy as np
@@ -128,6 +129,7 @@ def main(argv=None) -> int:
     ap.add_argument("b", type=_side, help="RESULTS.jsonl:METHOD, subtracted")
     ap.add_argument("--domain", default=None, help="only this domain's episodes")
     args = ap.parse_args(argv)
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # piped into head: stop quietly, as a shell tool does
     sides = []
     for path, method in (args.a, args.b):
         try:

@@ -237,7 +237,7 @@ def test_paired_comparison_matches_episodes_and_names_the_wrong_commands(tmp_pat
     a_rows = [row("a", "negative", 1000, 0.5, 0.9, [(absent, [present[0]]), (HOME, [present[0]])]),
               row("a", "negative", 1001, 0.5, 0.8), row("a", "addition", 1000, 1.0, None),
               row("a", "addition", 1002, 1.0, 1.0)]  # b never ran seed 1002: not paired
-    b_rows = [row("b", "negative", 1000, 0.0, 0.5, [(present[1], [present[0]]), (present[0], ["go to the checkout table"])]),
+    b_rows = [row("b", "negative", 1000, 0.0, 0.5, [(present[1], [present[0]]), ("pick up the basket", ["go to the table"])]),
               row("b", "negative", 1001, 0.5, 1.0), row("b", "addition", 1000, 0.5, 0.5)]
     a, b = episodes(a_rows, "a"), episodes(b_rows, "b")
     tp = paired(a, b, "progress")

@@ -66,8 +66,9 @@ def paired(a: dict[tuple, dict], b: dict[tuple, dict], metric: str, scenario: st
 
 @functools.lru_cache(maxsize=None)
 def _pick_labels(domain: str, seed: int) -> frozenset:
-    layout = sample_layout(domain, seed)
-    return frozenset(pick_label(layout, o.id) for o in layout.objects)
+    layout = sample_layout(domain, seed)  # the objects, and a container the robot carries (the basket)
+    return frozenset([pick_label(layout, o.id) for o in layout.objects]
+                     + [f"pick up the {c.label}" for c in layout.containers if c.free])
 
 
 def wrong_kind(domain: str, seed: int, prediction: dict) -> str:

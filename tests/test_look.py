@@ -48,11 +48,8 @@ def test_the_look_is_taken_on_arrival_and_an_item_put_leaves_it_once_a_look_conf
     assert look.update(after, issued, at_stop, holding=True) == seen  # the put under way: the item is in the hand
     assert look.update(after, issued, at_stop, holding=None) == seen  # no gripper reading: nothing confirmed
     assert look.update(after, issued, at_stop, holding=False) == seen - {pick}
-    assert look.unsay_missed_puts([["command", c] for c in issued]) == [["command", c] for c in issued]
     assert look.update(before, issued, short, holding=False) == seen - {pick}  # away from the stop: the verdict stays
     assert look.update(before, issued, at_stop, holding=False) == seen  # back on the shelf: to pick again
-    turns = [["user", "get all the drinks"], *(["command", c] for c in issued)]
-    assert look.unsay_missed_puts(turns) == turns[:2]  # and its pick and put read as not done
     assert look.update(after, issued + [drive], at_stop) == look.observe(after)  # a new drive there: a new look
     assert look.update(after, [drive], None) == look.seen  # no state: not known to be there
     assert look.update(after, [], at_stop) is None  # a new task

@@ -252,7 +252,6 @@ class Look:
             raise ValueError(f"the look at {checkpoint} was trained on crop {self.model.cfg.crop}, not LOOKS' {self.spec.crop}")
         self.seen: set | None = None  # the picks seen at the latest look; None: not looked yet
         self.gone: set = set()         # picks of seen whose put was sent, confirmed off the shelf since
-        self.back: set = set()         # ... and those a look has seen back on the shelf (the put missed)
 
     def see(self, image) -> dict:
         """(H, W, 3) uint8 overview camera -> {pick label: probability that its item is on the shelf}."""
@@ -264,21 +263,8 @@ class Look:
     def observe(self, image) -> set:
         """Look now: the picks whose items the overview ``image`` shows on the shelf, kept as what was seen."""
         self.seen = {label for label, p in self.see(image).items() if p > self.threshold}
-        self.gone, self.back = set(), set()
+        self.gone = set()
         return self.seen
-
-    def unsay_missed_puts(self, turns: list) -> list:
-        """``turns`` without the pick and the put of each item a look has seen back on the shelf since its
-        put was sent (``back``): a put that missed, so the VLM, which reads its command history as what
-        has been done, takes the item as still to get."""
-        turns = list(turns)
-        for pick in self.back:
-            put = f"put the {pick[len('pick up the '):]} in the {self.spec.container}"
-            for label in (put, pick):
-                last = max((i for i, (who, text) in enumerate(turns) if who == "command" and text == label), default=None)
-                if last is not None:
-                    del turns[last]
-        return turns
 
     def put_since(self, issued) -> set:
         """The picks of the items whose put into the container was issued since the latest drive of the look."""
@@ -308,7 +294,6 @@ class Look:
             put = self.put_since(issued) & self.seen
             now = self.see(image) if put else {}
             self.gone = {pick for pick in put if now[pick] <= self.threshold}
-            self.back = put - self.gone
         return None if self.seen is None else self.seen - self.gone
 
 

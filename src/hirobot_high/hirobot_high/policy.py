@@ -219,8 +219,7 @@ class HighLevelRunner:
     (``drive_allows``, from the joint state's base pose: grocery). ``place_gate``: no basket skill away
     from the checkout table (``place_allows``: grocery).
     ``look``: a look checkpoint of the domain (look.py: the overview camera's shelf, at full resolution,
-    when the base arrives there); then no pick of an item it did not see there, or has seen gone since its put,
-    and the VLM reads its history without the pick and put of an item seen back on the shelf after its put
+    when the base arrives there); then no pick of an item it did not see there, or has seen gone since its put
     (``look_threshold``: None, the look checkpoint's).
     ``home_margin``: a first home needs the VLM to score it this many nats above the likeliest afforded
     pick, else that pick (``_home_or_pick``; None: the checkpoint meta's ``home_margins``; 0: off).
@@ -294,13 +293,10 @@ class HighLevelRunner:
         sent = turns
         if self.put_last:
             turns = put_under_way_last(turns, holding)
-        issued = [text for who, text in turns if who == "command"]
-        there = None if self.look is None else self.look.update(image, issued, state, holding)
-        if self.look is not None:
-            turns = self.look.unsay_missed_puts(turns)
         seen = self.see(image)
         cache, mask, scene = self.prefill(image, turns, state, seen)
         t_prefill = time.perf_counter() - t0
+        issued = [text for who, text in turns if who == "command"]
         labels = affordable_skills(self.skills, self.cfg.scene_labels, scene[0], issued, self.affordance_threshold,
                                    self.gate_puts, holding) if self.affordances else self.skills
         if self.grip_gate:
@@ -309,9 +305,11 @@ class HighLevelRunner:
             labels = drive_allows(labels, issued, state)
         if self.place_gate:
             labels = place_allows(labels, state)
-        if there is not None:  # the pick under way stays, whatever the look said
-            labels = [label for label in labels if label not in self.look.labels or label in there
-                      or (issued and label == issued[-1])]
+        if self.look is not None:
+            there = self.look.update(image, issued, state, holding)
+            if there is not None:  # the pick under way stays, whatever the look said
+                labels = [label for label in labels if label not in self.look.labels or label in there
+                          or (issued and label == issued[-1])]
         if self.keep_word:
             ruled = word_rules_out(turns, labels, self.domain)
             labels = [label for label in labels if label not in ruled]

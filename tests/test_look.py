@@ -181,3 +181,32 @@ def test_tuning_counts_the_looks_errors_on_a_closed_loop_arrival():
     assert missed == sorted(missed) and phantom == sorted(phantom, reverse=True)
     assert max(missed) <= len(kinds) and max(phantom) <= len(LABELS) - len(kinds)
     assert missed[-1] + phantom[-1] < len(LABELS) / 2  # mostly seen right
+
+
+def test_the_offline_evaluation_replays_the_confirmation_at_the_demos_last_frame_at_the_shelf(tmp_path):
+    """evaluate.look_as_arrived, at a frame after the base left the shelf: the arrival's look, less the
+    items whose puts are done and which the last frame at the stop no longer shows (all of them: a
+    demo's puts land); nothing cut before the base has left, or without the gripper's reading."""
+    from types import SimpleNamespace
+
+    from hirobot_high.data import frame_state, planned_segments
+    from hirobot_high.evaluate import look_as_arrived
+    from hirobot_sim.episodes import DemoDataset, record_episode
+
+    assert record_episode("grocery", 1003, tmp_path, primitive_prob=0.0)["success"]
+    ep = DemoDataset(tmp_path, domain="grocery").episode(0)
+    policy = SimpleNamespace(look=look_mod.Look("checkpoints/look_grocery", "grocery"))
+    at_stop = [f for f in range(len(ep.image_steps)) if pose_at(frame_state(ep, f)[-3:], SHELF_STOP)]
+    done = next(done for _, seg, done, _ in planned_segments(ep) if seg["label"] == "go to the table")
+    later = at_stop[-1] + 3  # driving to the table
+    assert later < len(ep.image_steps) and not pose_at(frame_state(ep, later)[-3:], SHELF_STOP)
+    put = {c.replace("put the ", "pick up the ").replace(" in the basket", "") for c in done if c.endswith(" in the basket")}
+    assert put
+    look_as_arrived(policy, ep, "grocery", later, done)
+    arrived = set(policy.look.seen)
+    assert put <= arrived and policy.look.gone == put
+    assert policy.look.update(None, done, frame_state(ep, later), holding=False) == arrived - put
+    look_as_arrived(policy, ep, "grocery", later, done, gripper_feedback=False)
+    assert policy.look.gone == set()
+    look_as_arrived(policy, ep, "grocery", at_stop[-1], done)  # still at the stop: the runner's own look decides
+    assert policy.look.gone == set()

@@ -24,7 +24,6 @@ import json
 import math
 import pathlib
 import sys
-import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -33,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
-from .vision_pretrain import Scenes, evaluate_scenes, put_in_basket, start_state
+from .vision_pretrain import Scenes, evaluate_scenes, put_in_basket, read_shard, render_shards, start_state
 
 
 @dataclass(frozen=True)
@@ -175,19 +174,8 @@ def render_shard(domain: str, first_seed: int, layouts: int, views: int, labels:
     return {"images": np.stack(images), "target": np.stack(targets), "weight": np.ones((len(targets), len(labels)), np.float32)}
 
 
-def _render_job(job) -> str:
-    domain, first, layouts, views, labels, path = job
-    shard = render_shard(domain, first, layouts, views, labels)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **shard)
-    tmp.rename(path)
-    return path.name
-
-
 def render(out, domain: str, layouts: int, views: int, workers: int) -> None:
     """Write ``out/{domain}_{first seed}.npz`` shards; those already there are kept (resumable)."""
-    import multiprocessing as mp
-
     from .data import domain_pick_labels
 
     out = pathlib.Path(out)
@@ -199,19 +187,12 @@ def render(out, domain: str, layouts: int, views: int, workers: int) -> None:
         first = FIRST_SEED + k * SHARD_LAYOUTS
         path = out / f"{domain}_{first}.npz"
         if not path.is_file():
-            jobs.append((domain, first, min(SHARD_LAYOUTS, layouts - k * SHARD_LAYOUTS), views, labels, path))
-    print(f"{len(jobs)} shards to render into {out}", file=sys.stderr)
-    t0 = time.monotonic()
-    with mp.get_context("spawn").Pool(max(1, workers)) as pool:
-        for i, name in enumerate(pool.imap_unordered(_render_job, jobs), 1):
-            rate = i / (time.monotonic() - t0)
-            print(f"[{i}/{len(jobs)}] {name}  eta {(len(jobs) - i) / rate / 60:.1f} min", file=sys.stderr, flush=True)
+            jobs.append((render_shard, (domain, first, min(SHARD_LAYOUTS, layouts - k * SHARD_LAYOUTS), views, labels), path))
+    render_shards(jobs, out, workers)
 
 
 def load_scenes(folder) -> tuple[dict, list, list]:
     """(what labels.json says, training shards, held-out shards: the last)."""
-    import zipfile
-
     folder = pathlib.Path(folder)
     if not (folder / "labels.json").is_file():
         raise SystemExit(f"{folder}: no rendered looks (labels.json); run `python -m hirobot_high.look render --out {folder}`")
@@ -219,13 +200,7 @@ def load_scenes(folder) -> tuple[dict, list, list]:
     paths = sorted(folder.glob(f"{info['domain']}_*.npz"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
     if len(paths) < 2:
         raise SystemExit(f"{folder} holds {len(paths)} shard(s): training needs at least one besides the held-out last")
-    shards = []
-    for p in paths:
-        try:
-            with np.load(p) as z:
-                shards.append({k: z[k] for k in ("images", "target", "weight")})
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-            raise SystemExit(f"{p} cannot be read ({exc}): delete it and render again (only missing shards are)") from None
+    shards = [read_shard(p, f"python -m hirobot_high.look render --out {folder}") for p in paths]
     return info, shards[:-1], shards[-1:]
 
 

@@ -165,19 +165,39 @@ def render_shard(domain: str, first_seed: int, layouts: int, views: int, size: i
     return {"images": np.stack(images), "target": np.stack(targets), "weight": np.tile(weight, (len(targets), 1))}
 
 
-def _render_job(job) -> str:
-    domain, first, layouts, views, size, labels, path = job
-    shard = render_shard(domain, first, layouts, views, size, labels)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **shard)
+def _shard_job(job) -> str:
+    render_fn, args, path = job
+    tmp = path.with_suffix(".tmp.npz")  # renamed when whole: a shard cut off mid-write is rendered again
+    np.savez(tmp, **render_fn(*args))
     tmp.rename(path)
     return path.name
 
 
-def render(out, layouts: dict, views: int, size: int, workers: int) -> None:
-    """Write ``out/{domain}_{first seed}.npz`` shards; those already there are kept (resumable)."""
+def render_shards(jobs: list, out, workers: int) -> None:
+    """Run ``jobs`` ((render_fn, args, path): ``render_fn(*args)`` -> the shard's arrays, written to
+    ``path``) in ``workers`` processes, with progress."""
     import multiprocessing as mp
 
+    print(f"{len(jobs)} shards to render into {out}", file=sys.stderr)
+    t0 = time.monotonic()
+    with mp.get_context("spawn").Pool(max(1, workers)) as pool:
+        for i, name in enumerate(pool.imap_unordered(_shard_job, jobs), 1):
+            rate = i / (time.monotonic() - t0)
+            print(f"[{i}/{len(jobs)}] {name}  eta {(len(jobs) - i) / rate / 60:.1f} min", file=sys.stderr, flush=True)
+
+
+def read_shard(path, render_command: str) -> dict:
+    """A rendered shard's {images, target, weight}; one that cannot be read says how to render it again."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in ("images", "target", "weight")}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise SystemExit(f"{path} cannot be read ({exc}): delete it and run `{render_command}` again, which "
+                         "renders only the missing shards") from None
+
+
+def render(out, layouts: dict, views: int, size: int, workers: int) -> None:
+    """Write ``out/{domain}_{first seed}.npz`` shards; those already there are kept (resumable)."""
     from .data import scene_labels
 
     out = pathlib.Path(out)
@@ -190,13 +210,9 @@ def render(out, layouts: dict, views: int, size: int, workers: int) -> None:
             first = FIRST_SEED + 100_000 * d_i + k * SHARD_LAYOUTS
             path = out / f"{domain}_{first}.npz"
             if not path.is_file():
-                jobs.append((domain, first, min(SHARD_LAYOUTS, layouts[domain] - k * SHARD_LAYOUTS), views, size, labels, path))
-    print(f"{len(jobs)} shards to render into {out}", file=sys.stderr)
-    t0 = time.monotonic()
-    with mp.get_context("spawn").Pool(max(1, workers)) as pool:
-        for i, name in enumerate(pool.imap_unordered(_render_job, jobs), 1):
-            rate = i / (time.monotonic() - t0)
-            print(f"[{i}/{len(jobs)}] {name}  eta {(len(jobs) - i) / rate / 60:.1f} min", file=sys.stderr, flush=True)
+                jobs.append((render_shard, (domain, first, min(SHARD_LAYOUTS, layouts[domain] - k * SHARD_LAYOUTS),
+                                            views, size, labels), path))
+    render_shards(jobs, out, workers)
 
 
 # --- pretraining -------------------------------------------------------------------------------------
@@ -261,15 +277,11 @@ def load_shards(folder) -> tuple[list[str], dict, dict]:
         paths = sorted(folder.glob(f"{domain}_*.npz"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
         shards = []
         for p in paths:
-            try:
-                with np.load(p) as z:
-                    images, target, weight = z["images"], z["target"][:, columns], z["weight"][:, columns]
-            except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-                raise SystemExit(f"{p} cannot be read ({exc}): delete it and run `vision_pretrain render "
-                                 f"--out {folder}` again, which renders only the missing shards") from None
+            shard = read_shard(p, f"vision_pretrain render --out {folder}")
+            target, weight = shard["target"][:, columns], shard["weight"][:, columns]
             # other domains' objects are never there: cheap negatives, at a small weight, that keep
             # the head's every output meaningful for the VLM's scene token
-            shards.append({"images": images, "target": target,
+            shards.append({"images": shard["images"], "target": target,
                            "weight": np.where(weight > 0, weight, OTHER_DOMAIN_WEIGHT).astype(np.float32)})
         train_s[domain], held[domain] = shards[:-HELD_OUT_SHARDS], shards[-HELD_OUT_SHARDS:]
     return labels, train_s, held

@@ -102,6 +102,11 @@ def checkpoint_path(name: str) -> str:
     return str(ROOT / recorded_checkpoint(name))  # an absolute replacement stays itself
 
 
+def look_checkpoint(domain: str) -> str | None:
+    """The path of the domain's look (LOOK_CHECKPOINTS, or its --checkpoint); None: the domain has none."""
+    return checkpoint_path(LOOK_CHECKPOINTS[domain]) if domain in LOOK_CHECKPOINTS else None
+
+
 def low_checkpoint(domain: str, method: str) -> str:
     return f"low_{domain}_flat_synth" if method == "flat_synth" else f"low_{domain}"
 
@@ -203,8 +208,8 @@ def _high(method: str, domain: str):
         from .data import domain_skills
         return ZeroShotHighLevel(domain_skills(domain), threads=1)
     from .policy import HighLevelRunner
-    look = checkpoint_path(LOOK_CHECKPOINTS[domain]) if _robot["look"] and domain in LOOK_CHECKPOINTS else None
-    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1, look=look)
+    return HighLevelRunner(checkpoint_path(HIGH_CHECKPOINTS[method]), domain, threads=1,
+                           look=look_checkpoint(domain) if _robot["look"] else None)
 
 
 @functools.lru_cache(maxsize=3)

@@ -237,11 +237,11 @@ def main(argv=None) -> int:
                     help="ablation: no look at the grocery shelf on arrival (look.py)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
-    from .closed_loop import LOOK_CHECKPOINTS, checkpoint_path
+    from .closed_loop import look_checkpoint
 
     report = {}
     for domain in args.domains.split(","):
-        look = checkpoint_path(LOOK_CHECKPOINTS[domain]) if domain in LOOK_CHECKPOINTS and not args.no_look else None
+        look = None if args.no_look else look_checkpoint(domain)
         policy = make_policy(args.method, args.checkpoint, domain, affordances=not args.no_affordances,
                              affordance_threshold=args.affordance_threshold,
                              constrain_utterances=not args.free_utterances, put_last=not args.history_as_sent,

@@ -243,10 +243,11 @@ class Look:
 
     def put_since(self, issued) -> set:
         """The picks of the items whose put into the container was issued since the latest drive of the look."""
+        from .policy import put_object
+
         drives = [i for i, c in enumerate(issued) if c == self.spec.drive]
-        suffix = f" in the {self.spec.container}"
-        return {f"pick up the {c[len('put the '):-len(suffix)]}" for c in issued[drives[-1] + 1 if drives else 0:]
-                if c.startswith("put the ") and c.endswith(suffix)}
+        return {f"pick up the {put_object(c)}" for c in issued[drives[-1] + 1 if drives else 0:]
+                if put_object(c) is not None and c.endswith(f" in the {self.spec.container}")}
 
     def update(self, image, issued, state, holding: bool | None = None) -> set | None:
         """Looks at the overview ``image`` while the latest command ``issued`` is the look's drive and the
@@ -257,12 +258,13 @@ class Look:
         from the stop the latest verdict stays. Nothing issued yet: a new task, nothing seen."""
         from hirobot_sim.expert import DRIVE_STOPS, pose_at
 
+        from .policy import base_pose
+
         if not len(issued):
             self.seen = None
             return None
-        state = None if state is None else np.asarray(state, np.float64).reshape(-1)
-        at_stop = (state is not None and len(state) >= 3 and np.isfinite(state).all()
-                   and bool(pose_at(state[-3:], DRIVE_STOPS[self.spec.drive])))
+        base = base_pose(state)
+        at_stop = base is not None and bool(pose_at(base, DRIVE_STOPS[self.spec.drive]))
         if at_stop and image is not None and issued[-1] == self.spec.drive:
             self.observe(image)
         elif at_stop and image is not None and holding is False and self.seen is not None:

@@ -90,6 +90,15 @@ def gripper_allows(labels: list[str], holding: bool | None) -> list[str]:
     return [label for label in labels if not label.startswith(ruled)]
 
 
+def base_pose(state) -> np.ndarray | None:
+    """The base's x, y, yaw from a joint state (World.state's last three); None where it is not known
+    (no state, too short, not finite)."""
+    state = None if state is None else np.asarray(state, np.float64).reshape(-1)
+    if state is None or len(state) < 3 or not np.isfinite(state).all():
+        return None
+    return state[-3:]
+
+
 def drive_allows(labels: list[str], issued, state) -> list[str]:
     """While the latest command is a drive and the base does not yet stand at its stop (DRIVE_STOPS;
     the joint state's base x, y, yaw, World.state's last three), no pick or put: the VLM does not
@@ -98,8 +107,8 @@ def drive_allows(labels: list[str], issued, state) -> list[str]:
     from there. Once a pick or put has been sent, a base drifting off its stop rules nothing out. No
     state (None, not finite), everything."""
     stop = DRIVE_STOPS.get(issued[-1]) if len(issued) else None
-    state = None if state is None else np.asarray(state, np.float64).reshape(-1)
-    if stop is None or state is None or len(state) < 3 or not np.isfinite(state).all() or pose_at(state[-3:], stop):
+    base = base_pose(state)
+    if stop is None or base is None or pose_at(base, stop):
         return labels
     return [label for label in labels if not label.startswith(("pick up ", "put "))]  # as gripper_allows reads them
 
@@ -109,10 +118,10 @@ def place_allows(labels: list[str], state, radius_m: float = 0.3) -> list[str]:
     base (the joint state's last three, x y yaw) stands farther than ``radius_m`` from that stop: the
     VLM asked for the basket at the shelf, a drive early (README). The radius, not the drive's 5 cm, so
     that the base's creep during arm skills rules nothing out. No state (None, not finite), everything."""
-    state = None if state is None else np.asarray(state, np.float64).reshape(-1)
-    if state is None or len(state) < 3 or not np.isfinite(state).all():
+    base = base_pose(state)
+    if base is None:
         return labels
-    x, y = state[-3], state[-2]
+    x, y = base[0], base[1]
     return [label for label in labels
             if label not in SKILL_STOPS or np.hypot(x - SKILL_STOPS[label][0], y - SKILL_STOPS[label][1]) <= radius_m]
 

@@ -15,7 +15,7 @@ from hirobot_high.compare import episodes, paired, wrong_commands
 from hirobot_high.intent import HOME, acceptable_commands, choice_specs
 from hirobot_low.policy import PICK_RETRY_SECONDS
 from hirobot_sim.catalog import kinds
-from hirobot_sim.expert import SHELF_STOP, pick_label, run_task
+from hirobot_sim.expert import SHELF_STOP, pick_label, plan, run_task
 from hirobot_sim.scene import sample_layout
 from hirobot_sim.tasks import make_task, score_world
 from hirobot_sim.world import World
@@ -69,6 +69,46 @@ def test_grocery_drives_count_once_the_base_stands_at_the_stop():
     assert done_from_world(fresh, been) == ["go to the shelf"] and done_from_world(fresh) == []
 
 
+def test_a_flat_policy_is_scored_on_what_a_watcher_reads_off_its_motion():
+    """The paper scores flat policies' IA on the evaluator's reading of their behaviour. Read once a
+    second, the expert bussing the whole table is doing what "clean up the table" asks nearly always;
+    judged against "only the trash", every reach for a dish is wrong."""
+    from hirobot_high.closed_loop import watch, watched_command
+
+    world = World("table_bussing", 1001, render=False)
+    spec = make_task(world.layout, "bus_all")
+    reads, before, steps = [], None, [0]
+
+    def on_step(action, label):
+        nonlocal before
+        steps[0] += 1
+        if steps[0] % 50 == 0:  # 1 s
+            if before is not None:
+                done = done_from_world(world)
+                reads.append((watched_command(world, before, done), done))
+            before = watch(world)
+
+    run_task(world, spec, rng=np.random.default_rng(0), primitive_prob=0.0, on_step=on_step)
+    seen = [(cmd, done) for cmd, done in reads if cmd is not None]
+    assert len(seen) >= 0.6 * len(reads)  # a skill shows in most seconds
+    right = [cmd in acceptable_commands(world.layout, {"base": "bus_all"}, done) for cmd, done in seen]
+    assert np.mean(right) >= 0.9, seen
+    # every object's carry shows (a reach can be over within the second)
+    assert {cmd for cmd, _ in seen} >= {step[0] for step in plan(world.layout, spec) if step[0].startswith("put")}
+    dish_picks = {pick_label(world.layout, o.id) for o in world.layout.objects if o.kind_info.category != "trash"}
+    going_for_dishes = [(cmd, done) for cmd, done in seen if cmd in dish_picks]
+    assert going_for_dishes and not any(cmd in acceptable_commands(world.layout, {"base": "only_trash"}, done)
+                                        for cmd, done in going_for_dishes)
+    # a robot at rest is read as gone home, a base on its way to the shelf as that drive
+    still = World("grocery", 1000, render=False)
+    before = watch(still)
+    assert watched_command(still, before, []) == HOME
+    still.data.qpos[still.base_qpos] += 0.2
+    import mujoco
+    mujoco.mj_forward(still.model, still.data)
+    assert watched_command(still, before, []) == "go to the shelf"
+
+
 def test_any_choice_the_words_allow_is_accepted_and_scored():
     """"Two sweet things": the library's task takes the first two sweets on the shelf, but the user
     asked for any two. The expert fetches another pair: each of its commands is acceptable at the
@@ -105,10 +145,14 @@ def test_reduced_evaluation_runs_every_method_and_scores_known_outcomes(tmp_path
     assert result.returncode == 0, result.stderr[-2000:]
     rows = {r["method"]: r for r in map(json.loads, out.read_text().splitlines())}
     assert set(rows) == {"oracle", "zero_shot", "flat", "flat_synth", "hi_robot"} and not any("error" in r for r in rows.values())
-    # known: the oracle is right by definition; the flat VLA has no high level to score; nothing can be
-    # put away in 4 s, and the user said "wait" at 3 s, so the oracle's last command is going home
-    assert rows["oracle"]["ia"] == 1.0 and rows["flat"]["ia"] is None and rows["flat_synth"]["ia"] is None
-    assert rows["oracle"]["predictions"][-1]["command"] == HOME
+    # known: the oracle is right by definition; nothing can be put away in 4 s, and the user said "wait"
+    # at 3 s, so the oracle's last command is going home
+    assert rows["oracle"]["ia"] == 1.0 and rows["oracle"]["predictions"][-1]["command"] == HOME
+    # the flat VLA has no command to score: what it is seen to do is, once a second from 1 s, in the
+    # skills' words (or none, where nothing shows)
+    for flat in ("flat", "flat_synth"):
+        assert all(p["t"] >= 1.0 for p in rows[flat]["predictions"]) and len(rows[flat]["predictions"]) <= 3
+        assert all(p["command"] == HOME or p["command"].startswith(("pick up", "put")) for p in rows[flat]["predictions"])
     assert all(r["progress"] == 0.0 for r in rows.values())
     assert all(len(r["predictions"]) >= 4 for m, r in rows.items() if not m.startswith("flat"))  # 1 Hz + the interjection
     # resumable: a second run has nothing left to do

@@ -6,7 +6,8 @@ the system as the ROS graph does, in simulated time: the high level every 1 s an
 words, the low level a chunk every 0.1 s, the robot at 50 Hz; both levels are told whether the gripper
 holds an object, as the bridge's joint efforts tell the nodes (--no-gripper-feedback: not). Scored:
   IA  every high-level prediction: is its command consistent with the words so far and the state?
-      (intent.acceptable_commands, on the state read from the simulator)
+      (intent.acceptable_commands, on the state read from the simulator). The flat VLAs have no command:
+      what they are seen to do once a second (watched_command) is scored the same way
   TP  the scorer's task progress on the task the words asked for (before any "that's all": stopping
       early does not complete a task), and its violations
 Methods (the paper's): hi_robot (the VLM + low level), oracle (the task oracle as high level: the
@@ -39,13 +40,13 @@ import numpy as np
 import torch
 
 from hirobot_low.policy import PICK_RETRY_SECONDS, LowLevelRunner, execution
-from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
+from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, DRIVE_STOPS, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
 
 from .configuration_hi_vlm import OVERVIEW_CAMERA
-from .intent import HOME, IntentError, acceptable_commands, apply_intent, choice_specs, natural_destination
+from .intent import HOME, IntentError, acceptable_commands, apply_intent, choice_specs, done_objects, natural_destination
 
 METHODS = ("hi_robot", "oracle", "zero_shot", "flat", "flat_synth", "hi_robot_no_synth")
 FLAT_METHODS = ("flat", "flat_synth")  # no high level: the user's latest words go to the low level
@@ -185,6 +186,88 @@ def done_from_world(world: World, reached: set | None = None) -> list[str]:
     return done
 
 
+# --- what a watcher reads off a flat policy ------------------------------------------------------------
+# The paper scores a flat policy's IA on "the evaluator's interpretation of the intent of the policy
+# behavior": it has no command to score. This is that evaluator, automated: once a second, the skill the
+# robot's last second of motion shows, in the skills' own words, scored as a high level's command is.
+REACH_M = 0.02     # a gripper that came this much closer to something in a second is going for it
+AT_M = 0.06        # ... or one this close to an object and not leaving it (closing the fingers on it)
+STILL_M = 0.02     # grippers that moved less than this in a second are at rest
+REACH_RADIUS_M = 0.4  # farther than this an object is out of the arm's reach: not what it is going for
+DRIVE_M, DRIVE_RAD = 0.05, 0.15  # a base that moved or turned this much in a second is driving
+UNCLEAR = "(no skill)"  # a base driving away from both stops: no command says that
+
+
+def watch(world: World) -> dict:
+    """The positions watched_command compares a second later."""
+    names = [o.id for o in world.layout.objects] + [c.id for c in world.layout.containers]
+    return {"grips": [world.grip_position(a) for a in range(len(world.layout.arms))], "base": world.base_pose(),
+            "held": [h for h in world.held if h],
+            "at": {n: (world.position(n) if n in world.body else np.array(world.layout.container(n).pos)).copy()
+                   for n in names}}
+
+
+def watched_command(world: World, before: dict, done: list[str]) -> str | None:
+    """The command a person watching would say the robot carries out, from its motion since ``before``
+    (``watch`` a second ago) and what is ``done`` (done_from_world). A drive: toward the stop the base
+    closes on (None once it stands there: the drive is ending). An object held: its put into the container
+    the gripper heads for, else where it belongs. None held: the pick of the object a gripper closes on (of
+    one already put away, only while a gripper closes in on it: after a put the gripper lingers there).
+    Grippers at rest: going home. None: a put that has just let go, or grippers on the move to nothing
+    yet: nothing to read."""
+    layout, now = world.layout, watch(world)
+    if layout.mobile:
+        moved = now["base"] - before["base"]
+        if np.hypot(*moved[:2]) > DRIVE_M or abs(moved[2]) > DRIVE_RAD:
+            def gap(pose, stop):
+                return np.hypot(pose[0] - stop[0], pose[1] - stop[1]) + \
+                    0.3 * abs(np.angle(np.exp(1j * (pose[2] - stop[2]))))
+            closing = {cmd: gap(before["base"], stop) - gap(now["base"], stop) for cmd, stop in DRIVE_STOPS.items()}
+            cmd = max(closing, key=closing.get)
+            if closing[cmd] <= 0:
+                return UNCLEAR
+            return None if base_at(world, DRIVE_STOPS[cmd]) else cmd
+
+    def dist(a, n, pos, planar=False):
+        d = pos["grips"][a] - pos["at"][n]
+        return float(np.linalg.norm(d[:2] if planar else d))
+
+    held = [(a, h) for a, h in enumerate(world.held) if h]
+    if held:
+        arm, obj = held[0]
+        if obj == "basket":
+            return BASKET_PUT
+        # a put goes over its container: the one the gripper closes on most in x-y, if any
+        closing = {c.id: dist(arm, c.id, before, True) - dist(arm, c.id, now, True)
+                   for c in layout.containers if c.id != obj}
+        dest = max(closing, key=closing.get)
+        if closing[dest] <= REACH_M:
+            dest = natural_destination(layout, obj)
+        return place_label(layout, obj, dest, "put the bread on the cutting board" not in done)
+    if before["held"]:  # let go within the second: the gripper is still where the put took it
+        return None
+    # what is put away is left out (after a put the gripper lingers there, and on its way home passes
+    # over the container): a flat policy that takes something back out is read by its put, in its favour
+    pickable = [o.id for o in layout.objects if o.id not in done_objects(layout, done)]
+    # the basket rides in front of the arms, which pass over it to and from the shelf: read only at it
+    at = [(dist(a, n, now), n) for a in range(len(now["grips"])) for n in pickable + ["basket"] * layout.mobile
+          if dist(a, n, now) < AT_M and dist(a, n, before) - dist(a, n, now) > -REACH_M]
+    if at:
+        target = min(at)[1]
+    else:  # a reach: the object most in line with a gripper's motion, closing on it at least half as fast
+        reach = []
+        for a in range(len(now["grips"])):
+            speed = float(np.linalg.norm(now["grips"][a] - before["grips"][a]))
+            reach += [((dist(a, n, before) - dist(a, n, now)) / speed, n) for n in pickable
+                      if dist(a, n, before) - dist(a, n, now) > max(REACH_M, 0.5 * speed)
+                      and dist(a, n, now) < REACH_RADIUS_M]
+        target = max(reach)[1] if reach else None
+    if target is not None:
+        return BASKET_PICK if target == "basket" else pick_label(layout, target)
+    still = all(np.linalg.norm(g - b) < STILL_M for g, b in zip(now["grips"], before["grips"]))
+    return HOME if still else None
+
+
 # --- the methods' high levels --------------------------------------------------------------------------
 class OracleHigh:
     """The paper's expert human: always the oracle's command for the words so far and what is done."""
@@ -259,11 +342,30 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
     torch.manual_seed(seed)
     turns = [["user", scenario["prompt"]]]
     events = list(scenario["events"])
-    command, last_high, trigger = None, -1e9, True
+    command, last_high, trigger, watched = None, -1e9, True, None
     predictions, commands, lat, failure_frame = [], [], [], None
     steps = int(max_seconds * CONTROL_HZ)
     lo, hi = world.action_limits()
     chunk, row = None, CHUNK_EVERY
+
+    def judge(t: float, cmd: str, done: list[str], image=None) -> list[str]:
+        """Score a command at ``t``: a prediction, or what a flat policy is seen to do. Returns what was acceptable."""
+        nonlocal failure_frame
+        try:
+            ok = acceptable_commands(layout, intent, done)
+        except IntentError:
+            ok = [HOME]
+        predictions.append({"t": round(t, 2), "command": cmd, "ok": cmd in ok,
+                            "after": turns[-1][1] if turns[-1][0] == "user" else "", "expected": ok[:3]})
+        if failures_dir and failure_frame is None and cmd not in ok:
+            import cv2
+            failure_frame = str(pathlib.Path(failures_dir) / f"{domain}_{method}_{scenario_name}_{seed}.png")
+            pathlib.Path(failures_dir).mkdir(parents=True, exist_ok=True)
+            image = world.render(OVERVIEW_CAMERA[domain]) if image is None else image
+            cv2.imwrite(failure_frame, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            predictions[-1]["frame"] = failure_frame
+        return ok
+
     for k in range(steps):
         t = k / CONTROL_HZ
         while events and t >= events[0][0]:
@@ -278,29 +380,24 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             turns.append(["user", words])
             intent["ops"] += ops
             trigger = True
-        if high is None:  # flat VLA: the user's latest words are the command
+        if high is None:  # flat VLA: the user's latest words are the command, its IA what it is seen to do
             command = turns[-1][1] if turns[-1][0] == "user" else command
+            if t - last_high >= HIGH_PERIOD_S:
+                done = done_from_world(world, reached)
+                seen = None if watched is None else watched_command(world, watched, done)
+                if seen is not None:
+                    judge(t, seen, done)
+                watched, last_high = watch(world), t
         elif trigger or t - last_high >= HIGH_PERIOD_S:
             image = world.render(OVERVIEW_CAMERA[domain])
             done = done_from_world(world, reached)
             d = high.decide(image, turns, intent, done) if method == "oracle" else \
                 high.decide(image, turns, state=world.state(), holding=holding(world))
             lat.append(d.command_s)
-            try:
-                ok = acceptable_commands(layout, intent, done)
-            except IntentError:
-                ok = [HOME]
-            predictions.append({"t": round(t, 2), "command": d.command, "ok": d.command in ok,
-                                "after": turns[-1][1] if turns[-1][0] == "user" else "", "expected": ok[:3]})
+            ok = judge(t, d.command, done, image)
             if on_decision is not None:
                 on_decision(image, world.state(), [list(turn) for turn in turns],
                             {"base": intent["base"], "ops": [list(op) for op in intent["ops"]]}, done, ok, d, trigger)
-            if failures_dir and failure_frame is None and d.command not in ok:
-                import cv2
-                failure_frame = str(pathlib.Path(failures_dir) / f"{domain}_{method}_{scenario_name}_{seed}.png")
-                pathlib.Path(failures_dir).mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(failure_frame, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-                predictions[-1]["frame"] = failure_frame
             if d.utterance and trigger:  # answers user words once, as the node does
                 turns.append(["robot", d.utterance])
             if d.command != command:

@@ -165,6 +165,28 @@ def test_posed_grounding_samples_teach_where_the_named_object_is_and_no_actions(
     assert torch.equal(mixed[len(demo)]["images"], posed[0]["images"])
 
 
+def test_grounding_samples_on_new_layouts_start_half_their_picks_from_the_ready_pose(demos):
+    """``train --posed-layouts``: layouts no demo or held-out episode has, half the samples posed at the
+    ready pose (where the runner starts every pick), the others at demo states."""
+    from hirobot_low.data import GROUNDING_SEED, PosedGroundingSamples
+    from hirobot_sim.episodes import DemoDataset
+    from hirobot_sim.expert import pick_label
+    from hirobot_sim.scene import sample_layout
+
+    ep = DemoDataset(demos).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("front", "wrist"), "keypoint_camera": "front",
+                           "wrist_keypoint_cameras": ("wrist",)})
+    ready = ep.state[0].copy()
+    ready[:6] += 0.1  # a pose no demo state has
+    seeds = range(GROUNDING_SEED, GROUNDING_SEED + 4)
+    posed = PosedGroundingSamples("table_bussing", seeds, ep.state[::100], cfg,
+                                  lambda labels: {lab: torch.ones(384) for lab in labels}, n=40, ready_state=ready)
+    at_ready = [bool(np.allclose(posed[i]["state"][:6].numpy(), ready[:6])) for i in range(len(posed))]
+    assert 10 <= sum(at_ready) <= 30
+    labels = {pick_label(lay, o.id) for lay in map(lambda s: sample_layout("table_bussing", s), seeds) for o in lay.objects}
+    assert set(posed.labels) <= labels and len(set(posed.labels)) > 3
+
+
 def test_wrist_camera_samples_point_at_the_named_object_where_the_camera_saw_it(demos):
     """The wrist pixel comes from forward kinematics of the recorded joint state: in the recorded wrist
     image it lands on the object the pick names (its color), and once the gripper has closed it is gone."""

@@ -201,15 +201,21 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
             "target_pixel_valid": torch.tensor(pixel_ok), **out}
 
 
+GROUNDING_SEED = 200_000  # layouts of grounding-only samples on new layouts: never a demo's (0...) nor a held-out one's (1000...)
+
+
 class PosedGroundingSamples(torch.utils.data.Dataset):
-    """Grounding-only samples: a training layout rendered with the arms posed as the demos had them at
+    """Grounding-only samples: a layout (the demos' own, or new ones) rendered with the arms posed as the demos had them at
     some other moment (grippers open), and the pick command of one of its objects. No actions (all
     invalid): only the target, keypoint and wrist keypoint losses learn from them. In the closed loop a
     command often comes with the arm where no demo began that skill, and there the target head was
     off by 5.6 cm median against 3.2 cm for the same moment with the arm moved home (README)."""
 
-    def __init__(self, domain: str, seeds, states: np.ndarray, cfg: FlowVLAConfig, text_table, n: int, seed: int = 0):
-        """``states``: (N, S) joint states to pose the robot in (demo states); ``text_table`` as ChunkSamples'."""
+    def __init__(self, domain: str, seeds, states: np.ndarray, cfg: FlowVLAConfig, text_table, n: int, seed: int = 0,
+                 ready_state: np.ndarray | None = None):
+        """``seeds``: the layouts; ``states``: (N, S) joint states to pose the robot in (demo states);
+        ``ready_state``: given, half the samples are posed there instead (where the runner starts a pick);
+        ``text_table`` as ChunkSamples'."""
         from hirobot_sim.expert import pick_label
         from hirobot_sim.world import World
 
@@ -225,7 +231,8 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
             named = collections.Counter(pick_label(world.layout, o.id) for o in world.layout.objects)
             objects = [o for o in world.layout.objects if named[pick_label(world.layout, o.id)] == 1]
             for _ in range(min(per_world, n - len(self.images))):
-                state = states[rng.integers(len(states))].copy()
+                ready = ready_state is not None and rng.random() < 0.5
+                state = (ready_state if ready else states[rng.integers(len(states))]).copy()
                 state[gripper_dims(len(world.arms))] = 0.0
                 if world.layout.mobile:
                     world.set_base_pose(*state[base_dims(len(world.arms))])

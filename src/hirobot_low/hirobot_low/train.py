@@ -28,7 +28,7 @@ from hirobot_sim.scene import DOMAINS, FIXED_CAMERAS, arm_joint_dims, fixed_came
 
 from .checkpoint import save_checkpoint
 from .configuration_flow_vla import FlowVLAConfig
-from .data import ChunkSamples, Mixed, PosedGroundingSamples
+from .data import GROUNDING_SEED, ChunkSamples, Mixed, PosedGroundingSamples
 from .modeling_flow_vla import FlowVLA
 
 # the table's shoulder camera looks past the arm, which hides objects; the low level uses the front one
@@ -95,6 +95,10 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
                     help="also N grounding-only samples: training layouts with the arms posed as in other demo "
                          "moments (data.PosedGroundingSamples); 0: none")
     ap.add_argument("--posed-share", type=float, default=0.25, help="their share of the samples drawn")
+    ap.add_argument("--posed-layouts", type=int, default=0, metavar="N",
+                    help="the grounding-only samples on N new layouts (seeds from data.GROUNDING_SEED: never a "
+                         "demo's or a held-out one), half of them with the arms at the ready pose, where the "
+                         "runner starts every pick; 0: on the demos' own layouts")
     ap.add_argument("--skip-outliers", action="store_true",
                     help="draw no sample from a demo whose actions lie over 50 standard deviations from the mean "
                          "(named in a warning either way; the normalization stays the one it was judged by)")
@@ -149,8 +153,10 @@ def main(argv=None, words=None, words_share: float = 0.0) -> int:
                   + ("; left out" if left_out else "; --skip-outliers leaves it out"), file=sys.stderr)
     data.leave_out(seed for seed, _ in left_out)
     if args.posed_grounding:
-        posed = PosedGroundingSamples(args.domain, sorted(set(data.seeds)), np.concatenate(data.states), cfg,
-                                      embed_labels, args.posed_grounding, seed=args.seed + rank)
+        layouts = range(GROUNDING_SEED, GROUNDING_SEED + args.posed_layouts) if args.posed_layouts else sorted(set(data.seeds))
+        posed = PosedGroundingSamples(args.domain, layouts, np.concatenate(data.states), cfg, embed_labels,
+                                      args.posed_grounding, seed=args.seed + rank,
+                                      ready_state=np.array(ready_state, np.float32) if args.posed_layouts else None)
         data = Mixed(data, posed, args.posed_share)
     if rank == 0:
         params = sum(p.numel() for p in model.parameters())

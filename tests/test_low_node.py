@@ -259,6 +259,33 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert abs(homed["sim_seconds"] - ep["sim_seconds"] - picks * 0.3) < 0.05, (homed["sim_seconds"], ep["sim_seconds"])
 
 
+def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
+    """The shipped bussing policy's target head, read at the ready pose on held-out layouts, puts most
+    pick commands' object nearer it than any other object of the layout (it follows the words, not one
+    habitual spot), and the summary's error is the distance to the object named. A mobile base, whose
+    picks start at a drive's stop, is refused with that reason."""
+    import pytest
+    from hirobot_low.evaluate import head_error_summary, target_head_estimates
+    from hirobot_low.policy import LowLevelRunner
+
+    runner = LowLevelRunner("checkpoints/low_table_bussing")
+    rows, own_nearest = [], 0
+    for seed in (1000, 1001, 1002):
+        layout_rows = target_head_estimates(runner, "table_bussing", seed)
+        assert len(layout_rows) == len({r["label"] for r in layout_rows}) >= 3  # one row per object here
+        for r in layout_rows:
+            others = [o for other in layout_rows if other is not r for o in other["objects"]]
+            own = np.hypot(*np.subtract(r["estimate"], r["objects"][0]))
+            own_nearest += own < min(np.hypot(*np.subtract(r["estimate"], o)) for o in others)
+        rows += layout_rows
+    assert own_nearest >= 0.75 * len(rows), (own_nearest, len(rows))
+    summary = head_error_summary(rows)
+    errors = [100 * np.hypot(*np.subtract(r["estimate"], r["objects"][0])) for r in rows]
+    assert summary["objects"] == len(rows) and summary["median_cm"] == pytest.approx(float(np.median(errors)))
+    with pytest.raises(ValueError, match="mobile base"):
+        target_head_estimates(LowLevelRunner("checkpoints/low_grocery"), "grocery", 1000)
+
+
 def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
     """``--workers`` gives the episodes one process each and the same results as one process; an
     interrupted ``--out`` resumes with the seeds it lacks; another run's or a broken file is refused

@@ -7,7 +7,8 @@ skill's goal holds or its time runs out, then the next command follows. Reports 
 Picks start from the ready pose as in the node (``LowLevelRunner``; ``--no-ready-pose``: the policy from wherever it is).
 ``--shuffle-order`` gives the objects in a random order instead of the plan's (farthest first, as in
 every demo): a high level may ask for any remaining object, so this measures whether the policy
-follows the command rather than the demos' habit.
+follows the command rather than the demos' habit. ``--head-error`` runs no episode: it reads the
+policy's grounding, where its target head puts each object of the layouts (``target_head_estimates``).
 
   python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20 \\
       --workers 2 --out eval_heldout.json
@@ -28,10 +29,12 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import HOME_STEP, base_at, plan, shuffled_plan
+from hirobot_sim.expert import HOME_STEP, base_at, pick_label, plan, shuffled_plan
+from hirobot_sim.scene import arm_joint_dims
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
+from .data import image_tensor
 from .policy import LowLevelRunner
 
 REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 50 Hz: the node's 10 Hz)
@@ -175,6 +178,45 @@ def write_results(path: pathlib.Path, run: dict, episodes: list) -> dict:
     return summary
 
 
+def target_head_estimates(runner: LowLevelRunner, domain: str, seed: int) -> list[dict]:
+    """Where the policy's target head puts each object under its pick command, every arm at the ready
+    pose (where the runner starts a pick) and the scene settled: one row per pick label,
+    {"label", "estimate": (x, y), "objects": [(x, y) of each object the label names]}, in m, world
+    frame (fixed-base domains only). A pick's grip ends near that estimate
+    (docs/experiments.md), so this reads the policy's grounding without running it."""
+    if runner.ready is None:
+        raise ValueError("the checkpoint has no ready_state: there is no ready pose to read the head at")
+    world = World(domain, seed)
+    try:
+        if world.layout.mobile:  # its ready state stands the base at home, far from where its picks are made
+            raise ValueError(f"{domain} has a mobile base, whose picks start at a drive's stop, not at the "
+                             "ready pose: the head error is read in the fixed-base domains only")
+        for arm in range(len(world.arms)):
+            world.set_arm_configuration(arm, runner.ready[arm_joint_dims(arm)])
+        world.settle(0.3)
+        images = image_tensor(world.images(runner.cfg.cameras), runner.cfg.cameras, runner.cfg.image_size)
+        state = world.state()[: runner.cfg.state_dim]
+        named = collections.defaultdict(list)  # sandwich's two slices share one label
+        for obj in world.layout.objects:
+            named[pick_label(world.layout, obj.id)].append(tuple(float(v) for v in world.position(obj.id)[:2]))
+        rows = []
+        for label, objects in named.items():
+            batch = {"images": images, "text": runner.text(label)[None], "state": torch.from_numpy(state)[None]}
+            with torch.no_grad():
+                where = runner.model.encode_prefix(batch, with_tokens=True)[3][0].numpy() / 10.0  # 0.1 m units
+            rows.append({"label": label, "estimate": (float(where[0]), float(where[1])), "objects": objects})
+        return rows
+    finally:
+        world.close()
+
+
+def head_error_summary(rows: list[dict]) -> dict:
+    """The x-y error of target_head_estimates' rows (to the nearest object a label names), in cm."""
+    err = 100 * np.array([min(np.hypot(*np.subtract(r["estimate"], o)) for o in r["objects"]) for r in rows])
+    return {"objects": len(err), "median_cm": float(np.median(err)), "mean_cm": float(err.mean()),
+            "p90_cm": float(np.percentile(err, 90)), "under_4.5cm": float(np.mean(err < 4.5))}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", required=True)
@@ -190,9 +232,21 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ready-pose", action="store_true",
                     help="no scripted move to the ready pose before picks: every command is the learned policy's")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
+    ap.add_argument("--head-error", action="store_true",
+                    help="run no episode: the target head's x-y error at the ready pose on the --episodes layouts")
     ap.add_argument("--out", help="per-episode results and the summary as JSON, rewritten after every episode; "
                                   "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)
+    if args.head_error:
+        runner = LowLevelRunner(args.checkpoint, threads=max(1, args.workers))
+        try:
+            rows = [r for s in range(args.first_seed, args.first_seed + args.episodes)
+                    for r in target_head_estimates(runner, args.domain, s)]
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(head_error_summary(rows), indent=2))
+        return 0
     # a missing or mismatched checkpoint fails here, before any worker starts
     ready = LowLevelRunner(args.checkpoint, ready_pose=not args.no_ready_pose).ready is not None
     weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]

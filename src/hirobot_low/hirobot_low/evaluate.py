@@ -30,11 +30,10 @@ import numpy as np
 import torch
 
 from hirobot_sim.expert import HOME_STEP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims
+from hirobot_sim.scene import arm_joint_dims, state_layout
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
-from .data import image_tensor
 from .policy import LowLevelRunner
 
 REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 50 Hz: the node's 10 Hz)
@@ -186,24 +185,24 @@ def target_head_estimates(runner: LowLevelRunner, domain: str, seed: int) -> lis
     (docs/experiments.md), so this reads the policy's grounding without running it."""
     if runner.ready is None:
         raise ValueError("the checkpoint has no ready_state: there is no ready pose to read the head at")
+    if state_layout(runner.cfg.state_dim)[1]:  # its ready state stands the base at home, far from its picks
+        raise ValueError(f"{domain} has a mobile base, whose picks start at a drive's stop, not at the "
+                         "ready pose: the head error is read in the fixed-base domains only")
     world = World(domain, seed)
     try:
-        if world.layout.mobile:  # its ready state stands the base at home, far from where its picks are made
-            raise ValueError(f"{domain} has a mobile base, whose picks start at a drive's stop, not at the "
-                             "ready pose: the head error is read in the fixed-base domains only")
         for arm in range(len(world.arms)):
             world.set_arm_configuration(arm, runner.ready[arm_joint_dims(arm)])
         world.settle(0.3)
-        images = image_tensor(world.images(runner.cfg.cameras), runner.cfg.cameras, runner.cfg.image_size)
+        images = world.images(runner.cfg.cameras)
         state = world.state()[: runner.cfg.state_dim]
         named = collections.defaultdict(list)  # sandwich's two slices share one label
         for obj in world.layout.objects:
             named[pick_label(world.layout, obj.id)].append(tuple(float(v) for v in world.position(obj.id)[:2]))
         rows = []
         for label, objects in named.items():
-            batch = {"images": images, "text": runner.text(label)[None], "state": torch.from_numpy(state)[None]}
             with torch.no_grad():
-                where = runner.model.encode_prefix(batch, with_tokens=True)[3][0].numpy() / 10.0  # 0.1 m units
+                where = runner.model.encode_prefix(runner.batch(images, state, label), with_tokens=True)[3][0]
+            where = where.numpy() / 10.0  # 0.1 m units
             rows.append({"label": label, "estimate": (float(where[0]), float(where[1])), "objects": objects})
         return rows
     finally:
@@ -238,7 +237,7 @@ def main(argv=None) -> int:
                                   "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)
     if args.head_error:
-        runner = LowLevelRunner(args.checkpoint, threads=max(1, args.workers))
+        runner = LowLevelRunner(args.checkpoint)
         try:
             rows = [r for s in range(args.first_seed, args.first_seed + args.episodes)
                     for r in target_head_estimates(runner, args.domain, s)]

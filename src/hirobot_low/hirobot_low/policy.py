@@ -79,6 +79,12 @@ class LowLevelRunner:
             self._text[command] = shared_encoder()([command])[0]
         return self._text[command]
 
+    def batch(self, images: dict, state: np.ndarray, command: str) -> dict:
+        """The model's input batch of one observation: images {camera: (H, W, 3) uint8}, the
+        (state_dim,) float32 joint state and the command."""
+        return {"images": image_tensor(images, self.cfg.cameras, self.cfg.image_size),
+                "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
+
     def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None,
               executed: int | None = None, holding: bool | None = None) -> tuple[np.ndarray, float]:
         """(H, action_dim) actions and the inference time in seconds. ``executed``: rows of the latest
@@ -112,8 +118,7 @@ class LowLevelRunner:
                 return moved, time.perf_counter() - t0
             if arrived:
                 executed = None  # the pick itself starts fresh, not guided by the scripted hold
-        batch = {"images": image_tensor(images, self.cfg.cameras, self.cfg.image_size),
-                 "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
+        batch = self.batch(images, state, command)
         guide = None
         if self.guide_time and executed is not None and self._last is not None and self._last[0] == command \
                 and 0 <= executed < self.cfg.horizon and not command.startswith(self.fresh_commands):

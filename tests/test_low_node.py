@@ -262,8 +262,8 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
 def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
     """The shipped bussing policy's target head, read at the ready pose on held-out layouts, puts most
     pick commands' object nearer it than any other object of the layout (it follows the words, not one
-    habitual spot), and the summary's error is the distance to the object named. A mobile base, whose
-    picks start at a drive's stop, is refused with that reason."""
+    habitual spot), and the summary's error is the distance to the object named. A mobile base is read
+    at the shelf stop, where its item picks start."""
     import pytest
     from hirobot_low.evaluate import head_error_summary, target_head_estimates
     from hirobot_low.policy import LowLevelRunner
@@ -282,8 +282,11 @@ def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
     summary = head_error_summary(rows)
     errors = [100 * np.hypot(*np.subtract(r["estimate"], r["objects"][0])) for r in rows]
     assert summary["objects"] == len(rows) and summary["median_cm"] == pytest.approx(float(np.median(errors)))
-    with pytest.raises(ValueError, match="mobile base"):
-        target_head_estimates(LowLevelRunner("checkpoints/low_grocery"), "grocery", 1000)
+    # a mobile base is read where its picks start, at the shelf stop, and its head's base-frame estimate
+    # is brought into the world: on the shelf's row, 1.24 m out, not half a metre ahead of the origin
+    grocery = [r for seed in (1000, 1001) for r in target_head_estimates(LowLevelRunner("checkpoints/low_grocery"), "grocery", seed)]
+    assert len(grocery) >= 8 and all(abs(r["estimate"][0] - r["objects"][0][0]) < 0.1 for r in grocery), grocery
+    assert head_error_summary(grocery)["median_cm"] < 15.0
 
 
 def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):

@@ -187,6 +187,34 @@ def test_grounding_samples_on_new_layouts_start_half_their_picks_from_the_ready_
     assert set(posed.labels) <= labels and len(set(posed.labels)) > 3
 
 
+def test_grocery_grounding_samples_stand_the_base_at_the_shelf_where_its_items_are_picked():
+    """A mobile base's grounding samples are posed near the shelf stop, where every item pick is: demo
+    states elsewhere (home, the table) are passed over, and the ready half stands the base anywhere a
+    drive to the shelf may end, not at the ready state's home. The target is the item in the base's
+    frame, half a metre ahead. With no demo state near the shelf there is nothing to pose: a clear error."""
+    from hirobot_low.data import GROUNDING_SEED, PosedGroundingSamples
+    from hirobot_sim.expert import SHELF_STOP, TABLE_STOP, pose_at
+    from hirobot_sim.scene import base_dims
+
+    base = base_dims(2)
+    states = np.zeros((3, 17), np.float32)  # the first stands at home, where the demos start
+    states[1, base], states[2, base] = (0.8, 0.05, 0.1), TABLE_STOP
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("base", "left_wrist", "right_wrist"), "keypoint_camera": "base",
+                           "wrist_keypoint_cameras": ("left_wrist", "right_wrist"), "state_dim": 17, "action_dim": 16})
+    table = lambda labels: {lab: torch.ones(384) for lab in labels}  # noqa: E731
+    seeds = range(GROUNDING_SEED, GROUNDING_SEED + 2)
+    posed = PosedGroundingSamples("grocery", seeds, states, cfg, table, n=16, ready_state=states[0])
+    bases = np.array([posed[i]["state"][base].numpy() for i in range(len(posed))])
+    from_demo = np.isclose(bases, states[1, base]).all(1)
+    assert 0 < from_demo.sum() < len(posed)
+    assert pose_at(bases[~from_demo], SHELF_STOP).all()
+    assert len({tuple(b) for b in bases[~from_demo]}) == (~from_demo).sum()  # spread over the tolerance
+    ahead = np.array([posed[i]["target_xyz"].numpy() for i in range(len(posed))])
+    assert ((ahead[:, 0] > 0.4) & (ahead[:, 0] < 0.6)).all() and (np.abs(ahead[:, 1]) < 0.4).all(), ahead
+    with pytest.raises(ValueError, match="near the shelf stop"):
+        PosedGroundingSamples("grocery", seeds, states[[0, 2]], cfg, table, n=2, ready_state=states[0])
+
+
 def test_wrist_camera_samples_point_at_the_named_object_where_the_camera_saw_it(demos):
     """The wrist pixel comes from forward kinematics of the recorded joint state: in the recorded wrist
     image it lands on the object the pick names (its color), and once the gripper has closed it is gone."""

@@ -201,6 +201,7 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
             "target_pixel_valid": torch.tensor(pixel_ok), **out}
 
 
+NEAR_STOP_M, NEAR_STOP_RAD = 0.15, 0.3  # mobile base: the demo states grounding samples are posed in, near the shelf stop
 GROUNDING_SEED = 200_000  # layouts of grounding-only samples on new layouts: never a demo's (0...) nor a held-out one's (1000...)
 
 
@@ -213,10 +214,11 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
 
     def __init__(self, domain: str, seeds, states: np.ndarray, cfg: FlowVLAConfig, text_table, n: int, seed: int = 0,
                  ready_state: np.ndarray | None = None):
-        """``seeds``: the layouts; ``states``: (N, S) joint states to pose the robot in (demo states);
-        ``ready_state``: given, half the samples are posed there instead (where the runner starts a pick);
-        ``text_table`` as ChunkSamples'."""
-        from hirobot_sim.expert import pick_label
+        """``seeds``: the layouts; ``states``: (N, S) joint states to pose the robot in (demo states; with
+        a mobile base, those near the shelf stop, where its picks are); ``ready_state``: given, half the
+        samples are posed there instead (where the runner starts a pick; a mobile base where a drive to
+        the shelf ends); ``text_table`` as ChunkSamples'."""
+        from hirobot_sim.expert import SHELF_STOP, arrival_pose, pick_label, pose_at
         from hirobot_sim.world import World
 
         rng = np.random.default_rng(seed)
@@ -224,6 +226,12 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
         self.keypoint_camera = fixed_camera(domain, cfg.keypoint_camera) if cfg.keypoint_camera else None
         self.images, self.states, self.labels, self.targets, self.wrist = [], [], [], [], []
         seeds = list(seeds)
+        mobile = state_layout(states.shape[1])[1]
+        if mobile:  # the items are picked at the shelf: elsewhere the command's item is seldom in view
+            base = base_dims(state_layout(states.shape[1])[0])
+            states = states[pose_at(states[:, base], SHELF_STOP, NEAR_STOP_M, NEAR_STOP_RAD)]
+            if not len(states):
+                raise ValueError("no demo state has the base near the shelf stop to pose the robot in")
         per_world = max(1, n // len(seeds))
         while len(self.images) < n:
             world = World(domain, int(rng.choice(seeds)))
@@ -234,7 +242,9 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
                 ready = ready_state is not None and rng.random() < 0.5
                 state = (ready_state if ready else states[rng.integers(len(states))]).copy()
                 state[gripper_dims(len(world.arms))] = 0.0
-                if world.layout.mobile:
+                if mobile and ready:  # where a drive to the shelf ends: anywhere within its tolerance
+                    state[base_dims(len(world.arms))] = arrival_pose(SHELF_STOP, rng)
+                if mobile:
                     world.set_base_pose(*state[base_dims(len(world.arms))])
                 for k in range(len(world.arms)):
                     world.set_arm_configuration(k, state[arm_joint_dims(k)])

@@ -29,8 +29,8 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.expert import HOME_STEP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims, state_layout
+from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
+from hirobot_sim.scene import arm_joint_dims
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -179,17 +179,16 @@ def write_results(path: pathlib.Path, run: dict, episodes: list) -> dict:
 
 def target_head_estimates(runner: LowLevelRunner, domain: str, seed: int) -> list[dict]:
     """Where the policy's target head puts each object under its pick command, every arm at the ready
-    pose (where the runner starts a pick) and the scene settled: one row per pick label,
-    {"label", "estimate": (x, y), "objects": [(x, y) of each object the label names]}, in m, world
-    frame (fixed-base domains only). A pick's grip ends near that estimate
+    pose (where the runner starts a pick; a mobile base at the shelf stop, where its drive there ends)
+    and the scene settled: one row per pick label, {"label", "estimate": (x, y), "objects": [(x, y) of
+    each object the label names]}, in m, world frame. A pick's grip ends near that estimate
     (docs/experiments.md), so this reads the policy's grounding without running it."""
     if runner.ready is None:
         raise ValueError("the checkpoint has no ready_state: there is no ready pose to read the head at")
-    if state_layout(runner.cfg.state_dim)[1]:  # its ready state stands the base at home, far from its picks
-        raise ValueError(f"{domain} has a mobile base, whose picks start at a drive's stop, not at the "
-                         "ready pose: the head error is read in the fixed-base domains only")
     world = World(domain, seed)
     try:
+        if world.layout.mobile:  # the ready state stands the base at home; the items are picked at the shelf
+            world.set_base_pose(*SHELF_STOP)
         for arm in range(len(world.arms)):
             world.set_arm_configuration(arm, runner.ready[arm_joint_dims(arm)])
         world.settle(0.3)
@@ -202,8 +201,11 @@ def target_head_estimates(runner: LowLevelRunner, domain: str, seed: int) -> lis
         for label, objects in named.items():
             with torch.no_grad():
                 where = runner.model.encode_prefix(runner.batch(images, state, label), with_tokens=True)[3][0]
-            where = where.numpy() / 10.0  # 0.1 m units
-            rows.append({"label": label, "estimate": (float(where[0]), float(where[1])), "objects": objects})
+            x, y = where.numpy()[:2] / 10.0  # 0.1 m units; a mobile base's own frame
+            if world.layout.mobile:
+                bx, by, yaw = world.base_pose()
+                x, y = bx + np.cos(yaw) * x - np.sin(yaw) * y, by + np.sin(yaw) * x + np.cos(yaw) * y
+            rows.append({"label": label, "estimate": (float(x), float(y)), "objects": objects})
         return rows
     finally:
         world.close()
@@ -232,7 +234,7 @@ def main(argv=None) -> int:
                     help="no scripted move to the ready pose before picks: every command is the learned policy's")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
     ap.add_argument("--head-error", action="store_true",
-                    help="run no episode: the target head's x-y error at the ready pose on the --episodes layouts")
+                    help="run no episode: the target head's x-y error at the ready pose (a mobile base at the shelf stop) on the --episodes layouts")
     ap.add_argument("--out", help="per-episode results and the summary as JSON, rewritten after every episode; "
                                   "an interrupted run given the same --out resumes")
     args = ap.parse_args(argv)

@@ -363,12 +363,22 @@ DRIVE_STOPS = {"go to the shelf": SHELF_STOP, "go to the table": TABLE_STOP}  # 
 SKILL_STOPS = {BASKET_PICK: TABLE_STOP, BASKET_PUT: TABLE_STOP}  # skills done at one stop only -> that stop
 
 
-def base_at(world: World, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1) -> bool:
+STOP_TOLERANCE_M, STOP_TOLERANCE_RAD = 0.05, 0.1  # how near a stop a drive there is done
+
+
+def base_at(world: World, stop, tolerance_m: float = STOP_TOLERANCE_M, tolerance_rad: float = STOP_TOLERANCE_RAD) -> bool:
     """Whether the mobile base stands at a stop pose (x, y, yaw): where a drive there is done."""
     return bool(pose_at(world.base_pose(), stop, tolerance_m, tolerance_rad))
 
 
-def pose_at(pose, stop, tolerance_m: float = 0.05, tolerance_rad: float = 0.1):
+def arrival_pose(stop, rng: np.random.Generator) -> np.ndarray:
+    """A base pose (x, y, yaw) where a drive to ``stop`` may end: uniform within base_at's tolerance."""
+    r, angle = STOP_TOLERANCE_M * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
+    return np.array([stop[0] + r * np.cos(angle), stop[1] + r * np.sin(angle),
+                     stop[2] + rng.uniform(-STOP_TOLERANCE_RAD, STOP_TOLERANCE_RAD)], np.float32)
+
+
+def pose_at(pose, stop, tolerance_m: float = STOP_TOLERANCE_M, tolerance_rad: float = STOP_TOLERANCE_RAD):
     """base_at for base poses (..., 3) as x, y, yaw (a recorded demo's state[..., -3:]): bool (...)."""
     pose = np.asarray(pose)
     return (np.hypot(pose[..., 0] - stop[0], pose[..., 1] - stop[1]) < tolerance_m) & \

@@ -152,6 +152,38 @@ def test_runner_continues_the_chunk_under_way_only_for_the_same_command():
     assert np.array_equal(a, fresh.chunk(images, state, drive, noise=noises[0])[0])
 
 
+def test_a_mobile_base_stands_still_in_arm_skills_and_drives_as_the_policy_says():
+    """Grocery's shipped policy at the shelf stop: under pick, put and home commands the chunk's base
+    velocities are exactly 0 (policy.BASE_HOLD_COMMANDS), its arm rows are the policy's own (the same
+    noise gives them bit for bit without the hold); a drive keeps the policy's base velocities. Off, the
+    pick's base rows are the flow's, not 0. The results record the hold for a mobile base only."""
+    import torch
+
+    from hirobot_low.policy import LowLevelRunner, execution
+    from hirobot_sim.expert import SHELF_STOP, pick_label
+    from hirobot_sim.world import World
+
+    held, free = (LowLevelRunner("checkpoints/low_grocery", ready_pose=False, base_hold=b) for b in (True, False))
+    world = World("grocery", 1000)
+    world.set_base_pose(*SHELF_STOP)
+    images, state = world.images(held.cfg.cameras), world.state()
+    world.close()
+    noise = torch.randn(1, held.cfg.horizon, held.cfg.max_action_dim, generator=torch.Generator().manual_seed(0))
+    base = slice(14, 16)
+    for command in (pick_label(world.layout, world.layout.objects[0].id), "put the soda in the basket",
+                    "go back to home position", "go to the table"):
+        a, _ = held.chunk(images, state, command, noise=noise)
+        b, _ = free.chunk(images, state, command, noise=noise)
+        assert np.array_equal(a[:, :14], b[:, :14]), command
+        if command.startswith("go to "):
+            assert np.array_equal(a, b) and np.abs(a[:, base]).max() > 0.1
+        else:
+            assert not a[:, base].any() and b[:, base].any(), command
+    assert held.execution["base_hold"] and "base_hold" not in free.execution
+    assert "base_hold" not in LowLevelRunner("checkpoints/low_table_bussing").execution
+    assert "base_hold" not in execution({})
+
+
 def test_runner_starts_picks_from_the_ready_pose():
     """The shipped policy in a real MuJoCo world: at the demos' start pose a pick is the policy's at once;
     from elsewhere the arm first makes the scripted move there (grippers open) and the real arm arrives;

@@ -18,6 +18,7 @@ low_level:
     fresh_commands: ["go to "] # commands starting so are sampled fresh all the same (the base's drives)
     ready_pose: true          # picks start from the demos' start pose (a scripted move there first); home is that move
     pick_retry_s: 5.0         # a pick acted on this long under one command has missed: it starts over from there; 0: never
+    base_hold: true           # a mobile base stands still under pick, put and home commands, as in every demo
 
 high_level:
   ros__parameters:

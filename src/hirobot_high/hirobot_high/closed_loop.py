@@ -62,20 +62,21 @@ LOOK_CHECKPOINTS = {"grocery": "look_grocery"}  # domain -> its look (look.py), 
 CHECKPOINT_NAMES = (*HIGH_CHECKPOINTS.values(), *LOOK_CHECKPOINTS.values(),
                     *(f"low_{d}{flat}" for d in DOMAINS for flat in ("", "_flat_synth")))
 _replaced: dict[str, str] = {}  # --checkpoint NAME=PATH, set in every worker (use_checkpoints)
-# how the robot runs: --pick-retry (None: the low level's default), --no-gripper-feedback and --no-look,
-# set in every worker (use_checkpoints)
-_robot = {"pick_retry_s": None, "gripper_feedback": True, "look": True}
+# how the robot runs: --pick-retry (None: the low level's default), --no-gripper-feedback, --no-look and
+# --no-base-hold, set in every worker (use_checkpoints)
+_robot = {"pick_retry_s": None, "gripper_feedback": True, "look": True, "base_hold": True}
 
 
 def use_checkpoints(replaced: dict[str, str], pick_retry_s: float | None = None, gripper_feedback: bool = True,
-                    look: bool = True) -> None:
+                    look: bool = True, base_hold: bool = True) -> None:
     """Evaluate the checkpoints at these paths in place of the shipped ones of these names;
     ``pick_retry_s``: the low level's (LowLevelRunner; None: its default); ``gripper_feedback``: both
     levels are told whether the gripper holds an object (World.grasping), as the bridge's joint
-    efforts tell the nodes; ``look``: the VLM methods look with the domain's look (LOOK_CHECKPOINTS)."""
+    efforts tell the nodes; ``look``: the VLM methods look with the domain's look (LOOK_CHECKPOINTS);
+    ``base_hold``: the low level holds a mobile base still in arm skills (LowLevelRunner)."""
     _replaced.clear()
     _replaced.update(replaced)
-    _robot.update(pick_retry_s=pick_retry_s, gripper_feedback=gripper_feedback, look=look)
+    _robot.update(pick_retry_s=pick_retry_s, gripper_feedback=gripper_feedback, look=look, base_hold=base_hold)
     _high.cache_clear()
     _low.cache_clear()
 
@@ -301,8 +302,9 @@ def _low(domain: str, method: str = ""):
 
 
 def _low_options() -> dict:
-    """The LowLevelRunner options the run sets (the pick retry where given)."""
-    return {} if _robot["pick_retry_s"] is None else {"pick_retry_s": _robot["pick_retry_s"]}
+    """The LowLevelRunner options the run sets (the pick retry where given, the base hold)."""
+    return {"base_hold": _robot["base_hold"],
+            **({} if _robot["pick_retry_s"] is None else {"pick_retry_s": _robot["pick_retry_s"]})}
 
 
 def task_progress(layout, intent: dict, world) -> tuple[float, int]:
@@ -540,6 +542,9 @@ def main(argv=None) -> int:
                          "object detection): the put gate reads the head, a pick starts over by time alone")
     ap.add_argument("--no-look", action="store_true",
                     help="the VLM methods do not look at the grocery shelf on arrival (look.py)")
+    ap.add_argument("--no-base-hold", action="store_true",
+                    help="the low level does not hold a mobile base still in arm skills (as grocery's rows "
+                         "from before policy.BASE_HOLD_COMMANDS ran)")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
@@ -548,14 +553,17 @@ def main(argv=None) -> int:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
         ap.error(str(exc))
-    use_checkpoints(replaced, args.pick_retry, not args.no_gripper_feedback, not args.no_look)
+    robot = (args.pick_retry, not args.no_gripper_feedback, not args.no_look, not args.no_base_hold)
+    use_checkpoints(replaced, *robot)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
     for r in rows:  # resuming on other weights would put two models' episodes in one table row
+        if r["domain"] not in args.domains.split(",") or r["method"] not in args.methods.split(","):
+            continue  # a row this run adds nothing to
         this_run = episode_checkpoints(r["domain"], r["method"])
-        if r["method"] in args.methods.split(",") and r.get("checkpoints", this_run) != this_run:
-            ap.error(f"{out} holds {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
+        if r.get("checkpoints", this_run) != this_run:
+            ap.error(f"{out} holds {r['domain']} {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
                      "give this run another --out")
         # what the low level does beside its policy, and whether both levels read the gripper (rows from
         # before a field lack it: it was off then)
@@ -563,13 +571,13 @@ def main(argv=None) -> int:
         this_low = {**execution(json.loads(config.read_text()).get("meta", {}), **_low_options()),
                     "gripper_feedback": _robot["gripper_feedback"]}
         that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
+                    **({"base_hold": True} if r.get("base_hold") else {}),
                     "gripper_feedback": r.get("gripper_feedback", False)}
-        if r["method"] in args.methods.split(",") and that_low != this_low:
-            ap.error(f"{out} holds {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
+        if that_low != this_low:
+            ap.error(f"{out} holds {r['domain']} {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")
         that_seconds = r.get("seconds", 45.0)  # rows from before the field ran 45 s
-        if r["domain"] in args.domains.split(",") and r["method"] in args.methods.split(",") \
-                and that_seconds != args.seconds:
+        if that_seconds != args.seconds:
             ap.error(f"{out} holds {r['domain']} {r['method']} episodes of {that_seconds:g} simulated "
                      f"seconds, not {args.seconds:g}: give this run another --out")
     done = {(r["domain"], r["method"], r["scenario"], r["seed"]) for r in rows}
@@ -586,7 +594,7 @@ def main(argv=None) -> int:
     print(f"{len(jobs)} episodes to run ({len(done)} already in {out})", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers), use_checkpoints,
-                                             (replaced, args.pick_retry, not args.no_gripper_feedback, not args.no_look)) as pool, \
+                                             (replaced, *robot)) as pool, \
             open(out, "a") as f:
         for i, r in enumerate(pool.imap_unordered(_job, jobs), 1):
             f.write(json.dumps(r) + "\n")

@@ -138,9 +138,10 @@ def summarize(episodes: list) -> dict:
 _runner: LowLevelRunner | None = None  # one per worker process, built once (pool initializer)
 
 
-def _start_worker(checkpoint: str, ready_pose: bool = True) -> None:
+def _start_worker(checkpoint: str, ready_pose: bool = True, base_hold: bool = True) -> None:
     global _runner
-    _runner = LowLevelRunner(checkpoint, ready_pose=ready_pose, pick_retry_s=0)  # it times its own attempts
+    _runner = LowLevelRunner(checkpoint, ready_pose=ready_pose, pick_retry_s=0,  # it times its own attempts
+                             base_hold=base_hold)
 
 
 def _job(args):
@@ -230,6 +231,8 @@ def main(argv=None) -> int:
                     help="retry a missed pick from the home pose, not from where the miss left the arm")
     ap.add_argument("--home-before-picks", action="store_true",
                     help="send the arm home before every pick (the demos go from a put straight to the next pick)")
+    ap.add_argument("--no-base-hold", action="store_true",
+                    help="a mobile base moves as the policy says in arm skills too (policy.BASE_HOLD_COMMANDS)")
     ap.add_argument("--no-ready-pose", action="store_true",
                     help="no scripted move to the ready pose before picks: every command is the learned policy's")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
@@ -249,7 +252,8 @@ def main(argv=None) -> int:
         print(json.dumps(head_error_summary(rows), indent=2))
         return 0
     # a missing or mismatched checkpoint fails here, before any worker starts
-    ready = LowLevelRunner(args.checkpoint, ready_pose=not args.no_ready_pose).ready is not None
+    probe = LowLevelRunner(args.checkpoint, ready_pose=not args.no_ready_pose, base_hold=not args.no_base_hold)
+    ready = probe.ready is not None
     weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]
     protocol = {"shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
     if args.home_between_attempts:  # recorded only where used: files from before it resume
@@ -260,6 +264,8 @@ def main(argv=None) -> int:
            **protocol}
     if ready:  # recorded only where used: files from before it resume
         run["ready_pose"] = True
+    if probe.execution.get("base_hold"):
+        run["base_hold"] = True
     out = pathlib.Path(args.out) if args.out else None
     try:
         episodes = read_results(out, run) if out else []
@@ -273,7 +279,7 @@ def main(argv=None) -> int:
         print(f"resuming {out}: {len(have)} episodes there, {len(jobs)} to run", file=sys.stderr)
     t0 = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers), _start_worker,
-                                                 (args.checkpoint, not args.no_ready_pose)) as pool:
+                                                 (args.checkpoint, not args.no_ready_pose, not args.no_base_hold)) as pool:
         for i, ep in enumerate(pool.imap_unordered(_job, jobs), 1):
             episodes.append(ep)
             if out:

@@ -42,6 +42,7 @@ class LowLevelNode(Node):
         self.declare_parameter("fresh_commands", list(FRESH_COMMANDS))  # command prefixes never guided
         self.declare_parameter("ready_pose", True)
         self.declare_parameter("pick_retry_s", PICK_RETRY_SECONDS)
+        self.declare_parameter("base_hold", True)  # a mobile base stands still in arm skills
         p = self.get_parameter
         checkpoint = pathlib.Path(p("checkpoint").value)
         if not checkpoint.is_absolute() and not checkpoint.exists() and "HIROBOT_ROOT" in os.environ:
@@ -50,7 +51,8 @@ class LowLevelNode(Node):
                                      guide_time=float(p("guide_time").value),
                                      fresh_commands=tuple(p("fresh_commands").value),
                                      ready_pose=bool(p("ready_pose").value),
-                                     pick_retry_s=float(p("pick_retry_s").value))
+                                     pick_retry_s=float(p("pick_retry_s").value),
+                                     base_hold=bool(p("base_hold").value))
         self.max_image_age = float(p("max_image_age").value)
         self.images: dict[str, tuple[float, np.ndarray]] = {}
         self.state: tuple | None = None  # (stamp, positions, whether the gripper holds something or None)

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.scene import READY_SETTLE_SECONDS, READY_TOLERANCE, ready_move
+from hirobot_sim.scene import ARM_JOINTS, READY_SETTLE_SECONDS, READY_TOLERANCE, ready_move, state_layout
 
 from .checkpoint import load_policy
 from .data import image_tensor
@@ -34,16 +34,25 @@ HOME_COMMAND = "go back to home position"
 # high level, 80 bussing episodes: 37 of the 46 picks kept 12 s or more; retried, TP 0.51 -> 0.69, README).
 PICK_RETRY_SECONDS = 5.0
 CONTROL_HZ = 50
+# Arm skills, during which a mobile base stands in every demo. The flow's residual on the base's
+# velocities is not zero (grocery, picks at the shelf: turn rate 0.04 rad/s median, up to 0.35), and over
+# a 5 s pick it turned the base up to 0.33 rad, carrying the item 16 cm across the gripper's path: under
+# these commands the runner holds the base still (README).
+BASE_HOLD_COMMANDS = (*READY_COMMANDS, "put ", HOME_COMMAND)
 
 
-def execution(meta: dict, ready_pose: bool = True, pick_retry_s: float = PICK_RETRY_SECONDS) -> dict:
+def execution(meta: dict, ready_pose: bool = True, pick_retry_s: float = PICK_RETRY_SECONDS,
+              base_hold: bool = True) -> dict:
     """What a runner on a checkpoint with this ``meta`` (its config.json's) does beside its learned
-    policy, as evaluation results record it: {"ready_pose": bool, "pick_retry_s": seconds, 0 never}.
-    Both need the checkpoint's ``ready_state``."""
+    policy, as evaluation results record it: {"ready_pose": bool, "pick_retry_s": seconds, 0 never}, and
+    for a mobile base held still in arm skills, "base_hold": True (recorded only where used: results
+    from before it read the same). The first two need the checkpoint's ``ready_state``."""
     if pick_retry_s < 0:
         raise ValueError(f"pick_retry_s must be 0 (never) or more, not {pick_retry_s}")
     ready = bool(ready_pose) and meta.get("ready_state") is not None
-    return {"ready_pose": ready, "pick_retry_s": float(pick_retry_s) if ready else 0.0}
+    mobile = meta.get("ready_state") is not None and state_layout(len(meta["ready_state"]))[1]
+    return {"ready_pose": ready, "pick_retry_s": float(pick_retry_s) if ready else 0.0,
+            **({"base_hold": True} if base_hold and mobile else {})}
 
 
 class LowLevelRunner:
@@ -53,11 +62,11 @@ class LowLevelRunner:
     pose the demos' first picks start from (``READY_COMMANDS``), reached by a scripted move; off, or for a
     checkpoint without a ``ready_state``, every command is the learned policy's. ``pick_retry_s``: a pick
     the policy has acted on this long without the command changing starts over from the ready pose
-    (needs it; 0: never)."""
+    (needs it; 0: never). ``base_hold``: a mobile base's velocities are 0 under ``BASE_HOLD_COMMANDS``."""
 
     def __init__(self, checkpoint: str, threads: int = 1, guide_time: float = GUIDE_TIME,
                  fresh_commands: tuple = FRESH_COMMANDS, ready_pose: bool = True,
-                 pick_retry_s: float = PICK_RETRY_SECONDS):
+                 pick_retry_s: float = PICK_RETRY_SECONDS, base_hold: bool = True):
         if threads:
             torch.set_num_threads(threads)
         self.model, self.meta = load_policy(checkpoint)
@@ -66,7 +75,10 @@ class LowLevelRunner:
         self.fresh_commands = tuple(fresh_commands)
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
-        self.execution = execution(self.meta, ready_pose, pick_retry_s)
+        self.execution = execution(self.meta, ready_pose, pick_retry_s, base_hold)
+        arms, mobile = state_layout(self.cfg.state_dim)
+        # the base's forward speed and turn rate follow the arms' joints and grippers in the action
+        self._base_actions = slice(arms * (ARM_JOINTS + 1), None) if base_hold and mobile else None
         self.ready = np.asarray(self.meta["ready_state"], dtype=np.float32)[: self.cfg.state_dim] \
             if self.execution["ready_pose"] else None
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
@@ -125,6 +137,8 @@ class LowLevelRunner:
             rest = self._last[1][executed:]
             guide = torch.from_numpy(np.concatenate([rest, np.repeat(rest[-1:], executed, axis=0)]))[None]
         actions = self.model.predict_action_chunk(batch, noise, guide, self.guide_time)[0].numpy()
+        if self._base_actions is not None and command.startswith(BASE_HOLD_COMMANDS):
+            actions[:, self._base_actions] = 0.0
         self._last = (command, actions)
         return actions, time.perf_counter() - t0
 

@@ -211,6 +211,25 @@ def test_eval_runs_the_checkpoint_it_is_given_and_will_not_mix_two_in_one_result
         assert refused.returncode == 2 and "--checkpoint" in refused.stderr, (bad, refused.stderr[-2000:])
 
 
+def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_checked(tmp_path):
+    """A grocery row says its low level held the base still in arm skills (policy.BASE_HOLD_COMMANDS);
+    resuming it without the hold is refused, while a table bussing run into the same file, which adds
+    nothing to the grocery rows, goes ahead."""
+    out = tmp_path / "results.jsonl"
+    args = ["eval", "--episodes", "1", "--seconds", "2", "--scenarios", "negative", "--methods", "oracle",
+            "--workers", "1", "--out", str(out)]
+    result = run_hirobot(*args, "--domains", "grocery", timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (row,) = map(json.loads, out.read_text().splitlines())
+    assert row["domain"] == "grocery" and row["base_hold"] is True
+    refused = run_hirobot(*args, "--domains", "grocery", "--no-base-hold")
+    assert refused.returncode == 2 and "base_hold" in refused.stderr, refused.stderr[-2000:]
+    bussing = run_hirobot(*args, "--domains", "table_bussing", "--no-base-hold", timeout=600)
+    assert bussing.returncode == 0, bussing.stderr[-2000:]
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["domain"] for r in rows] == ["grocery", "table_bussing"] and "base_hold" not in rows[1]
+
+
 def test_summary_averages_per_method_and_scenario():
     rows = [{"domain": "d", "method": "m", "scenario": "s", "seed": i, "progress": p, "violations": v, "ia": ia}
             for i, (p, v, ia) in enumerate([(1.0, 0, 1.0), (0.5, 1, 0.5), (0.0, 0, None)])]

@@ -352,3 +352,21 @@ def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
     assert evaluate.main(common + ["--out", str(broken)]) == 2
     assert "is not a low-level evaluation result" in capsys.readouterr().err
     assert broken.read_text() == '{"episodes": ['
+
+
+def test_a_grocery_evaluation_records_the_drive_limit_and_the_base_hold(tmp_path, capsys):
+    """A domain with drives records the drive's time limit and the base hold with its results, so a file
+    run under the old 8 s limit, or without the hold, is not resumed into a new run's numbers."""
+    from hirobot_low import evaluate
+
+    out = tmp_path / "eval.json"
+    common = ["--domain", "grocery", "--checkpoint", "checkpoints/low_grocery", "--time-scale", "0.02", "--episodes", "1"]
+    assert evaluate.main(common + ["--out", str(out)]) == 0
+    done = json.loads(out.read_text())
+    assert done["run"]["drive_limit_s"] == evaluate.TIME_LIMIT["drive"] and done["run"]["base_hold"] is True
+    older = dict(done, run={k: v for k, v in done["run"].items() if k != "drive_limit_s"})
+    out.write_text(json.dumps(older))
+    assert evaluate.main(common + ["--out", str(out)]) == 2
+    assert "holds another run" in capsys.readouterr().err
+    assert evaluate.main(common + ["--no-base-hold", "--out", str(tmp_path / "free.json")]) == 0
+    assert "base_hold" not in json.loads((tmp_path / "free.json").read_text())["run"]

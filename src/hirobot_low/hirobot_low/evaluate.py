@@ -30,14 +30,17 @@ import numpy as np
 import torch
 
 from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims
+from hirobot_sim.scene import arm_joint_dims, sample_layout
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
 from .policy import LowLevelRunner
 
 REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 50 Hz: the node's 10 Hz)
-TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 8.0, "home": 3.0}
+# Each skill gets about twice the scripted expert's time to its goal: a pick 2.2 s, a put 1.9 s, home 1.2 s,
+# the drive from the shelf to the table 5.8 s to the stop's tolerance (8 s before, 1.4x, while the expert's
+# own noisy demos of that drive take 8.7 s median: README)
+TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 12.0, "home": 3.0}
 PICK_ATTEMPTS = 2
 
 
@@ -264,6 +267,8 @@ def main(argv=None) -> int:
            **protocol}
     if ready:  # recorded only where used: files from before it resume
         run["ready_pose"] = True
+    if sample_layout(args.domain, args.first_seed).mobile:  # a domain with drives: the limit they had
+        run["drive_limit_s"] = TIME_LIMIT["drive"]
     if probe.execution.get("base_hold"):
         run["base_hold"] = True
     out = pathlib.Path(args.out) if args.out else None

@@ -76,9 +76,9 @@ class LowLevelRunner:
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
         self.execution = execution(self.meta, ready_pose, pick_retry_s, base_hold)
-        arms, mobile = state_layout(self.cfg.state_dim)
         # the base's forward speed and turn rate follow the arms' joints and grippers in the action
-        self._base_actions = slice(arms * (ARM_JOINTS + 1), None) if base_hold and mobile else None
+        self._base_actions = slice(state_layout(self.cfg.state_dim)[0] * (ARM_JOINTS + 1), None) \
+            if self.execution.get("base_hold") else None
         self.ready = np.asarray(self.meta["ready_state"], dtype=np.float32)[: self.cfg.state_dim] \
             if self.execution["ready_pose"] else None
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]

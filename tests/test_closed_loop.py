@@ -4,6 +4,7 @@ method whose outcomes are known in advance."""
 from __future__ import annotations
 
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -228,6 +229,38 @@ def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_c
     assert bussing.returncode == 0, bussing.stderr[-2000:]
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["domain"] for r in rows] == ["grocery", "table_bussing"] and "base_hold" not in rows[1]
+
+
+def test_a_rerun_merges_in_place_of_its_methods_rows_with_its_failure_frames(tmp_path):
+    """``--merge``: a rerun's rows replace the results file's rows of the same domain and method, in the
+    file's order, its failure frames copied beside the file and the replaced rows' own removed; the other
+    methods' rows are kept as they were, and the report is rewritten. A broken rerun file changes nothing."""
+    main, rerun = tmp_path / "eval" / "results.jsonl", tmp_path / "rerun" / "results.jsonl"
+    args = ["eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "2", "--scenarios", "negative",
+            "--workers", "1"]
+    assert run_hirobot(*args, "--methods", "zero_shot,oracle", "--out", str(main), timeout=600).returncode == 0
+    assert run_hirobot(*args, "--methods", "zero_shot", "--first-seed", "1001", "--out", str(rerun),
+                       timeout=600).returncode == 0
+    before = {r["method"]: r for r in map(json.loads, main.read_text().splitlines())}
+    (new,) = map(json.loads, rerun.read_text().splitlines())
+    assert before["zero_shot"]["failure_frame"] and new["failure_frame"]  # the zero-shot LM errs at once
+    merged = run_hirobot("eval", "--merge", str(rerun), "--out", str(main))
+    assert merged.returncode == 0, merged.stderr[-2000:]
+    after = [json.loads(line) for line in main.read_text().splitlines()]
+    # in the file's order: each method where it was
+    assert [(r["method"], r["seed"]) for r in after] == [(m, 1001 if m == "zero_shot" else 1000) for m in before]
+    assert next(r for r in after if r["method"] == "oracle") == before["oracle"]
+    moved = next(r for r in after if r["method"] == "zero_shot")
+    assert pathlib.Path(moved["failure_frame"]).parent == main.parent / "failures"
+    assert pathlib.Path(moved["failure_frame"]).read_bytes() == pathlib.Path(new["failure_frame"]).read_bytes()
+    assert not pathlib.Path(before["zero_shot"]["failure_frame"]).exists()  # the replaced row's frame
+    assert "| table_bussing | zero_shot |" in (main.parent / "table.md").read_text()
+    broken = tmp_path / "broken.jsonl"
+    broken.write_text(rerun.read_text() + "{not json\n")
+    text = main.read_text()
+    refused = run_hirobot("eval", "--merge", str(broken), "--out", str(main))
+    assert refused.returncode == 2 and "broken.jsonl:2 is not JSON" in refused.stderr, refused.stderr[-2000:]
+    assert main.read_text() == text
 
 
 def test_summary_averages_per_method_and_scenario():

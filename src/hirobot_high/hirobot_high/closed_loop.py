@@ -22,6 +22,10 @@ without p_gen). Results append to a JSONL file
 
 Each row records the checkpoints it ran on, how the robot ran (the low level's ready pose and pick
 retry, the gripper feedback) and its simulated seconds; resuming a results file on others is refused.
+A rerun of some methods goes to its own file first; ``--merge`` then puts its rows in place of those
+(domain, method) rows of ``--out``, with their failure frames:
+
+  hirobot eval --merge runs/rerun/results.jsonl --out eval/results.jsonl
 """
 
 from __future__ import annotations
@@ -523,6 +527,70 @@ def bar_chart(summary: dict, metric: str, path) -> None:
     cv2.imwrite(str(path), img)
 
 
+def read_rows(path: pathlib.Path) -> list[dict]:
+    """The episode rows of a results file. ValueError, naming the line, for one that is not a row."""
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{n} is not JSON ({exc.msg})") from None
+        if not isinstance(row, dict) or not {"domain", "method", "scenario", "seed"} <= row.keys():
+            raise ValueError(f"{path}:{n} is not an episode row (domain, method, scenario, seed)")
+        rows.append(row)
+    return rows
+
+
+def merge_results(source: pathlib.Path, into: pathlib.Path) -> tuple[list, int]:
+    """Put ``source``'s rows in place of every (domain, method) of ``into`` that ``source`` holds, keeping
+    ``into``'s order; their failure frames are copied to ``into``'s ``failures/`` (the rows' paths
+    rewritten), and frames only the replaced rows used are removed. Checked whole before anything is
+    written (ValueError: a broken file, a missing frame). Returns (the (domain, method) pairs replaced,
+    rows removed)."""
+    import shutil
+
+    new, old = read_rows(source), read_rows(into) if into.exists() else []
+    frames = into.parent / "failures"
+    missing = [r["failure_frame"] for r in new if r.get("failure_frame") and not pathlib.Path(r["failure_frame"]).is_file()]
+    if missing:
+        raise ValueError(f"{source} names failure frames that are not there: {', '.join(missing[:3])}")
+    pairs = list(dict.fromkeys((r["domain"], r["method"]) for r in new))
+    kept = [r for r in old if (r["domain"], r["method"]) not in pairs]
+    removed = [r for r in old if (r["domain"], r["method"]) in pairs]
+    frames.mkdir(parents=True, exist_ok=True)
+    for r in new:
+        if r.get("failure_frame"):
+            target = frames / pathlib.Path(r["failure_frame"]).name
+            if pathlib.Path(r["failure_frame"]).resolve() != target.resolve():
+                shutil.copyfile(r["failure_frame"], target)
+            r["failure_frame"] = str(target)
+        for pred in r.get("predictions", []):
+            if pred.get("frame"):
+                pred["frame"] = str(frames / pathlib.Path(pred["frame"]).name)
+    order = {k: i for i, k in enumerate(dict.fromkeys([*((r["domain"], r["method"]) for r in old), *pairs]))}
+    rows = sorted(kept + new, key=lambda r: order[(r["domain"], r["method"])])  # stable: each pair's own order
+    tmp = into.with_name(f".{into.name}.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    os.replace(tmp, into)
+    used = {pathlib.Path(r["failure_frame"]).name for r in rows if r.get("failure_frame")}
+    for r in removed:
+        if r.get("failure_frame") and pathlib.Path(r["failure_frame"]).name not in used:
+            (frames / pathlib.Path(r["failure_frame"]).name).unlink(missing_ok=True)
+    return pairs, len(removed)
+
+
+def write_report(out: pathlib.Path) -> str:
+    """summary.json, table.md and the IA / TP bar charts beside a results file; returns the table."""
+    summary = summarize(read_rows(out))
+    (out.parent / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out.parent / "table.md").write_text(markdown(summary) + "\n")
+    for metric in ("IA", "TP"):
+        bar_chart(summary, metric, out.parent / f"{metric.lower()}.png")
+    return markdown(summary)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domains", default="table_bussing")
@@ -545,10 +613,22 @@ def main(argv=None) -> int:
     ap.add_argument("--no-base-hold", action="store_true",
                     help="the low level does not hold a mobile base still in arm skills (as grocery's rows "
                          "from before policy.BASE_HOLD_COMMANDS ran)")
+    ap.add_argument("--merge", metavar="RESULTS", type=pathlib.Path,
+                    help="run nothing: put this results file's rows in place of --out's rows of the same "
+                         "domains and methods (failure frames too), then rewrite the report")
     ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                     help="evaluate the checkpoint at PATH in place of checkpoints/NAME (repeatable): "
                          f"NAME is one of {', '.join(CHECKPOINT_NAMES)}")
     args = ap.parse_args(argv)
+    if args.merge:
+        try:
+            pairs, removed = merge_results(args.merge, pathlib.Path(args.out))
+        except (OSError, ValueError) as exc:
+            ap.error(str(exc))
+        print(f"{args.out}: {removed} rows of {', '.join(f'{d} {m}' for d, m in pairs)} replaced from {args.merge}",
+              file=sys.stderr)
+        print(write_report(pathlib.Path(args.out)).split("\n\n")[0])
+        return 0
     try:
         replaced = parse_checkpoints(args.checkpoint)
     except ValueError as exc:
@@ -603,13 +683,7 @@ def main(argv=None) -> int:
             msg = r.get("error") or f"TP {r['progress']:.2f} IA {r['ia'] if r['ia'] is None else round(r['ia'], 2)}"
             print(f"[{i}/{len(jobs)}] {r['domain']} {r['method']} {r['scenario']} seed {r['seed']}: {msg}  "
                   f"eta {(len(jobs) - i) / rate / 60:.0f} min", file=sys.stderr, flush=True)
-    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
-    summary = summarize(rows)
-    (out.parent / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out.parent / "table.md").write_text(markdown(summary) + "\n")
-    for metric in ("IA", "TP"):
-        bar_chart(summary, metric, out.parent / f"{metric.lower()}.png")
-    print(markdown(summary).split("\n\n")[0])
+    print(write_report(out).split("\n\n")[0])
     return 0
 
 

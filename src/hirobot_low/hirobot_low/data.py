@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from hirobot_sim.scene import (arm_joint_dims, base_dims, fixed_camera, gripper_dims, project_point, project_to_camera,
-                               state_layout)
+                               state_layout, to_base_frame)
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -190,9 +190,7 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
                "wrist_pixel_valid": torch.tensor(ok)}
     arms, base = state_layout(len(state))
     if xyz is not None and base:  # mobile base: the point in the base's frame
-        bx, by, yaw = state[base_dims(arms)]
-        dx, dy = xyz[0] - bx, xyz[1] - by
-        xyz = np.array([np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy, xyz[2]])
+        xyz = np.array([*to_base_frame(xyz[0], xyz[1], state[base_dims(arms)]), xyz[2]])
     pixel = project_to_camera(keypoint_camera, xyz) if xyz is not None and keypoint_camera else None
     pixel_ok = pixel is not None and bool(np.all(np.abs(pixel) < 1.0))
     return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),

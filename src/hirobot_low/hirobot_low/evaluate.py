@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims, sample_layout
+from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -207,8 +207,7 @@ def target_head_estimates(runner: LowLevelRunner, domain: str, seed: int) -> lis
                 where = runner.model.encode_prefix(runner.batch(images, state, label), with_tokens=True)[3][0]
             x, y = where.numpy()[:2] / 10.0  # 0.1 m units; a mobile base's own frame
             if world.layout.mobile:
-                bx, by, yaw = world.base_pose()
-                x, y = bx + np.cos(yaw) * x - np.sin(yaw) * y, by + np.sin(yaw) * x + np.cos(yaw) * y
+                x, y = from_base_frame(x, y, world.base_pose())
             rows.append({"label": label, "estimate": (float(x), float(y)), "objects": objects})
         return rows
     finally:

@@ -56,6 +56,19 @@ def base_dims(arms: int) -> list[int]:
     return list(range(arms * (ARM_JOINTS + 1), arms * (ARM_JOINTS + 1) + 3))
 
 
+def to_base_frame(x, y, pose):
+    """World x, y -> the frame of a mobile base standing at ``pose`` (x, y, yaw): x ahead, y to its left."""
+    bx, by, yaw = pose
+    dx, dy = x - bx, y - by
+    return np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy
+
+
+def from_base_frame(x, y, pose):
+    """to_base_frame's inverse: x, y in the frame of a base at ``pose`` -> world x, y."""
+    bx, by, yaw = pose
+    return bx + np.cos(yaw) * x - np.sin(yaw) * y, by + np.sin(yaw) * x + np.cos(yaw) * y
+
+
 def gripper_dims(arms: int) -> list[int]:
     """Where each of ``arms`` arms' gripper sits in a joint state or action (World.state's layout)."""
     return [a * (ARM_JOINTS + 1) + ARM_JOINTS for a in range(arms)]

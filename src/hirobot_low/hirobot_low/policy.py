@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from hirobot_sim.scene import ARM_JOINTS, READY_SETTLE_SECONDS, READY_TOLERANCE, ready_move, state_layout
+from hirobot_sim.scene import READY_SETTLE_SECONDS, READY_TOLERANCE, ready_move, state_layout
 
 from .checkpoint import load_policy
 from .data import image_tensor
@@ -76,9 +76,6 @@ class LowLevelRunner:
         self._text: dict[str, torch.Tensor] = {}
         self._last: tuple[str, np.ndarray] | None = None  # command and actions of the latest chunk
         self.execution = execution(self.meta, ready_pose, pick_retry_s, base_hold)
-        # the base's forward speed and turn rate follow the arms' joints and grippers in the action
-        self._base_actions = slice(state_layout(self.cfg.state_dim)[0] * (ARM_JOINTS + 1), None) \
-            if self.execution.get("base_hold") else None
         self.ready = np.asarray(self.meta["ready_state"], dtype=np.float32)[: self.cfg.state_dim] \
             if self.execution["ready_pose"] else None
         self._move: list | None = None  # the scripted move under way: [command, its rows (T, action_dim), rows done]
@@ -137,8 +134,8 @@ class LowLevelRunner:
             rest = self._last[1][executed:]
             guide = torch.from_numpy(np.concatenate([rest, np.repeat(rest[-1:], executed, axis=0)]))[None]
         actions = self.model.predict_action_chunk(batch, noise, guide, self.guide_time)[0].numpy()
-        if self._base_actions is not None and command.startswith(BASE_HOLD_COMMANDS):
-            actions[:, self._base_actions] = 0.0
+        if self.execution.get("base_hold") and command.startswith(BASE_HOLD_COMMANDS):
+            actions[:, -2:] = 0.0  # the base's forward speed and turn rate, last in the action (World.step)
         self._last = (command, actions)
         return actions, time.perf_counter() - t0
 

@@ -259,7 +259,7 @@ def test_a_rerun_merges_in_place_of_its_methods_rows_with_its_failure_frames(tmp
     broken.write_text(rerun.read_text() + "{not json\n")
     text = main.read_text()
     refused = run_hirobot("eval", "--merge", str(broken), "--out", str(main))
-    assert refused.returncode == 2 and "broken.jsonl:2 is not JSON" in refused.stderr, refused.stderr[-2000:]
+    assert refused.returncode == 2 and "broken.jsonl:2: not a JSON row" in refused.stderr, refused.stderr[-2000:]
     assert main.read_text() == text
 
 

@@ -49,6 +49,7 @@ from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
 from hirobot_sim.world import CONTROL_HZ, World
 
+from .compare import read_rows
 from .configuration_hi_vlm import OVERVIEW_CAMERA
 from .intent import HOME, IntentError, acceptable_commands, apply_intent, choice_specs, done_objects, natural_destination
 
@@ -527,22 +528,6 @@ def bar_chart(summary: dict, metric: str, path) -> None:
     cv2.imwrite(str(path), img)
 
 
-def read_rows(path: pathlib.Path) -> list[dict]:
-    """The episode rows of a results file. ValueError, naming the line, for one that is not a row."""
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{n} is not JSON ({exc.msg})") from None
-        if not isinstance(row, dict) or not {"domain", "method", "scenario", "seed"} <= row.keys():
-            raise ValueError(f"{path}:{n} is not an episode row (domain, method, scenario, seed)")
-        rows.append(row)
-    return rows
-
-
 def merge_results(source: pathlib.Path, into: pathlib.Path) -> tuple[list, int]:
     """Put ``source``'s rows in place of every (domain, method) of ``into`` that ``source`` holds, keeping
     ``into``'s order; their failure frames are copied to ``into``'s ``failures/`` (the rows' paths
@@ -552,6 +537,9 @@ def merge_results(source: pathlib.Path, into: pathlib.Path) -> tuple[list, int]:
     import shutil
 
     new, old = read_rows(source), read_rows(into) if into.exists() else []
+    broken = [r for r in new + old if not isinstance(r, dict) or not {"domain", "method", "scenario", "seed"} <= r.keys()]
+    if broken:
+        raise ValueError(f"{source} or {into} holds a row that is not an episode's (domain, method, scenario, seed)")
     frames = into.parent / "failures"
     missing = [r["failure_frame"] for r in new if r.get("failure_frame") and not pathlib.Path(r["failure_frame"]).is_file()]
     if missing:

@@ -30,20 +30,23 @@ from .intent import HOME
 METRICS = {"IA": "ia", "TP": "progress"}
 
 
-def load(path) -> list[dict]:
-    """The finished episodes of a results file (rows that report an error are left out)."""
+def read_rows(path) -> list[dict]:
+    """Every row of a results file. ValueError, naming the line, for one that is not JSON."""
     rows = []
     for number, line in enumerate(pathlib.Path(path).read_text().splitlines(), 1):
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
+            rows.append(json.loads(line))
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}:{number}: not a JSON row ({exc.msg}); a run cut off mid-write leaves "
                              "its last line so: delete it and resume the run") from None
-        if "error" not in row:
-            rows.append(row)
     return rows
+
+
+def load(path) -> list[dict]:
+    """The finished episodes of a results file (rows that report an error are left out)."""
+    return [row for row in read_rows(path) if "error" not in row]
 
 
 def episodes(rows: list[dict], method: str, domain: str | None = None) -> dict[tuple, dict]:

@@ -84,6 +84,29 @@ def test_flow_matching_loss_decreases_on_a_tiny_overfit_set():
     assert last < 0.5 * first, (first, last)
 
 
+def test_teacher_forcing_conditions_training_on_the_true_goal_and_inference_on_the_head():
+    """With goal_teacher_forcing, a training sample with a known target conditions the expert on the
+    true point (noised by goal_noise_m), one without on the head's estimate; at inference the head's
+    estimate always, so a policy never needs the simulator's answer to act."""
+    cfg = FlowVLAConfig(**{**SMALL, "goal_teacher_forcing": 1.0, "goal_noise_m": 0.0})
+    model = FlowVLA(cfg)
+    torch.nn.init.normal_(model.goal_proj.weight)  # zero-initialised: the goal would vanish
+    data = dict(batch(cfg), target_xyz=torch.tensor([[0.5, 0.1, 0.2], [0.4, -0.2, 0.3], [0.0, 0.0, 0.0]]),
+                target_valid=torch.tensor([True, True, False]))
+    _, _, _, where = model.encode_prefix(data, with_tokens=True)
+    cache = model.encode_prefix(data)
+    assert torch.allclose(cache.goal[:2], model.goal_proj(data["target_xyz"][:2] * 10.0))
+    assert torch.allclose(cache.goal[2], model.goal_proj(where[2]))
+    noisy = FlowVLA(FlowVLAConfig(**{**SMALL, "goal_teacher_forcing": 1.0, "goal_noise_m": 0.03}))
+    noisy.load_state_dict(model.state_dict())
+    gap = noisy.encode_prefix(data).goal[:2] - cache.goal[:2]
+    assert gap.abs().max() > 0  # noised, by a few cm
+    model.eval()
+    assert torch.allclose(model.encode_prefix(data).goal, model.goal_proj(where))
+    with pytest.raises(ValueError, match="goal_teacher_forcing"):
+        FlowVLAConfig(goal_teacher_forcing=1.5)
+
+
 def test_guided_sampling_keeps_the_mode_of_the_chunk_under_way():
     """One observation, two demonstrated chunks (all +1 or all -1: go left or go right). Fresh samples
     take either; started from the rest of a +1 chunk, every sample stays +1, in half the steps."""

@@ -132,6 +132,29 @@ def test_a_mobile_base_learns_the_target_in_its_own_frame_and_fixed_arms_in_the_
     assert not target_fields(None, grocery, None, None)["target_valid"]
 
 
+def test_the_basket_an_item_is_put_in_is_where_the_base_carries_it(tmp_path):
+    """The basket rides on grocery's base, its layout position given in the base's frame: a put's target
+    is that point wherever the base has driven (at the shelf, 0.74 m from where the layout's number
+    would put it as a world point), and the wrist pixel is taken from the same world point."""
+    from hirobot_low.data import ChunkSamples
+    from hirobot_sim.episodes import DemoDataset, record_episode
+    from hirobot_sim.scene import base_dims, sample_layout
+
+    assert record_episode("grocery", 5, tmp_path, primitive_prob=0.0)["success"]
+    ep = DemoDataset(tmp_path).episode(0)
+    cfg = FlowVLAConfig(**{**TINY, "cameras": ("base", "left_wrist", "right_wrist"), "keypoint_camera": "base",
+                           "wrist_keypoint_cameras": ("left_wrist", "right_wrist"), "state_dim": 17, "action_dim": 16})
+    data = ChunkSamples([ep], cfg, {lab: torch.zeros(384) for lab in set(ep.labels)})
+    basket = torch.tensor(sample_layout("grocery", 5).container("basket").pos, dtype=torch.float32)
+    puts = [s for s in ep.segments if s["label"].endswith("in the basket")]
+    assert puts
+    for seg in puts:
+        assert np.linalg.norm(ep.state[seg["start"], base_dims(2)][:2]) > 0.5  # driven to the shelf
+        for k in (seg["start"], seg["end"] - 1):
+            sample = data[data.index.index((0, k))]
+            assert sample["target_valid"] and torch.allclose(sample["target_xyz"], basket, atol=1e-4), sample["target_xyz"]
+
+
 def test_posed_grounding_samples_teach_where_the_named_object_is_and_no_actions(demos):
     """Grounding-only samples: a training layout with the arm posed as in a demo state, a pick command
     whose target is that object (also in the wrist camera, where it is in view), and no action

@@ -43,6 +43,13 @@ class FlowVLAConfig:
         action token of the expert, added to its flow-time embedding, so the expert is told where the
         command points instead of having to find it by attention (which, measured, it did not: at
         segment starts its samples went to different objects).
+      goal_teacher_forcing, goal_noise_m: in training, this share of the samples whose target is known
+        condition the expert on the true point, noised with this std (m) per axis, instead of the
+        target head's estimate. Fed only the head's detached estimate, which is off early in training
+        and is learned from the same prefix features, the expert learned to find the object through
+        attention and to ignore the goal: fed the true point at inference, grocery's grasps held 3 of
+        32, as with the head's. The noise keeps it reading the images too, as the head's estimate
+        at inference is a few cm off. 0: the head's estimate always (checkpoints before it).
       keypoint_camera: a camera fixed in the robot frame (see ``hirobot_sim.scene.FIXED_CAMERAS``) whose
         first keypoint map is trained, with a cross-entropy against a Gaussian at the pixel where the
         commanded object (or destination) is, to find that object ("" for none). This is the direct
@@ -88,6 +95,8 @@ class FlowVLAConfig:
     augment_shift: int = 0
     target_loss_weight: float = 1.0
     goal_conditioning: bool = True
+    goal_teacher_forcing: float = 0.0
+    goal_noise_m: float = 0.03
     keypoint_camera: str = ""
     keypoint_loss_weight: float = 1.0
     wrist_keypoint_cameras: tuple = ()
@@ -125,6 +134,9 @@ class FlowVLAConfig:
                 (self.wrist_keypoint_cameras and not self.keypoints):
             raise ValueError(f"wrist_keypoint_cameras {self.wrist_keypoint_cameras} must be cameras {self.cameras} "
                              "other than keypoint_camera, with keypoints > 0")
+        if not 0.0 <= self.goal_teacher_forcing <= 1.0 or self.goal_noise_m < 0:
+            raise ValueError(f"goal_teacher_forcing {self.goal_teacher_forcing} must be in [0, 1] and goal_noise_m "
+                             f"{self.goal_noise_m} >= 0")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if not 0 < self.state_dim <= self.max_state_dim:

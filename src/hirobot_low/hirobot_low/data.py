@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import torch
 
-from hirobot_sim.scene import (arm_joint_dims, base_dims, fixed_camera, gripper_dims, project_point, project_to_camera,
-                               state_layout, to_base_frame)
+from hirobot_sim.scene import (arm_joint_dims, base_dims, fixed_camera, from_base_frame, gripper_dims, project_point,
+                               project_to_camera, state_layout, to_base_frame)
 
 from .configuration_flow_vla import FlowVLAConfig
 
@@ -38,20 +38,25 @@ def image_tensor(images: dict, cameras, size: int) -> torch.Tensor:
 
 def step_targets(ep, kinematics) -> np.ndarray:
     """(T, 3) world xyz each control step's skill is about, NaN where none: the object a pick names
-    (where it lay at the start), the destination of a place. Only for the auxiliary losses; primitives
-    and "home" have none. Where one label names several objects (either slice of bread), a segment's
-    is the one its gripper went to: of those, the nearest to a grip site (forward kinematics of the
-    recorded state, ``kinematics`` a World of the domain) when the segment ends."""
+    (where it lay at the start), the destination of a place. Only for the auxiliary losses and the
+    goal's teacher forcing; primitives and "home" have none. Where one label names several objects
+    (either slice of bread), a segment's is the one its gripper went to: of those, the nearest to a
+    grip site (forward kinematics of the recorded state, ``kinematics`` a World of the domain) when the
+    segment ends. A container that rides on the base (grocery's basket) is where the base carries it
+    at each step: its layout position is in the base's frame."""
     from hirobot_sim.expert import plan
     from hirobot_sim.scene import sample_layout
 
     layout = sample_layout(ep.domain, ep.seed)
     seen: dict = {}
+    on_base = set()  # labels whose destination rides on the base
     for step in plan(layout, ep.task):
         if step[1] == "pick" and step[2] != "basket":
             seen.setdefault(step[0], set()).add(layout.object(step[2]).pos)
         elif step[1] == "place" and step[2] != "basket":
             seen.setdefault(step[0], set()).add(layout.container(step[3]).pos)
+            if layout.container(step[3]).free:
+                on_base.add(step[0])
     out = np.full((ep.num_steps, 3), np.nan, np.float32)
     for seg in ep.segments:
         places = np.array(sorted(seen.get(seg["label"], ())), np.float32).reshape(-1, 3)
@@ -59,8 +64,12 @@ def step_targets(ep, kinematics) -> np.ndarray:
             grips = kinematics.grip_positions(ep.state[seg["end"] - 1:seg["end"]])[0]   # (N_arms, 3)
             gaps = np.linalg.norm(places[:, None, :2] - grips[None, :, :2], axis=-1).min(1)
             places = places[np.argmin(gaps)][None]
-        if len(places):
-            out[seg["start"]:seg["end"]] = places[0]
+        if not len(places):
+            continue
+        out[seg["start"]:seg["end"]] = places[0]
+        if seg["label"] in on_base:
+            pose = ep.state[seg["start"]:seg["end"], base_dims(len(layout.arms))].T   # (3, steps): x, y, yaw
+            out[seg["start"]:seg["end"], 0], out[seg["start"]:seg["end"], 1] = from_base_frame(*places[0, :2], pose)
     return out
 
 

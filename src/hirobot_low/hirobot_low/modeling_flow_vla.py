@@ -251,9 +251,21 @@ class FlowVLA(nn.Module):
         n_img = x.shape[1] - self.cfg.text_tokens - 1
         where = self.target_head(x[:, n_img:n_img + self.cfg.text_tokens].mean(1))  # (B, 3), in 0.1 m
         # detached: the target head stays a plain position estimate, trained by the target loss alone
-        goal = self.goal_proj(where.detach()) if self.cfg.goal_conditioning else torch.zeros_like(x[:, 0])
+        goal = self.goal_proj(self.goal_point(batch, where.detach())) if self.cfg.goal_conditioning \
+            else torch.zeros_like(x[:, 0])
         cache = PrefixCache([blk.attn.keys_values(blk.norm1(x)) for blk in self.expert], goal)
         return (cache, x, keypoint_logits, where) if with_tokens else cache
+
+    def goal_point(self, batch: dict, where: torch.Tensor) -> torch.Tensor:
+        """(B, 3) point the expert is conditioned on, in 0.1 m: the target head's estimate ``where``, or
+        in training, for ``goal_teacher_forcing`` of the samples with a known target, the true point
+        noised (FlowVLAConfig)."""
+        if not (self.training and self.cfg.goal_teacher_forcing and "target_xyz" in batch):
+            return where
+        forced = batch["target_valid"].bool() & (torch.rand(where.shape[0], device=where.device)
+                                                 < self.cfg.goal_teacher_forcing)
+        true = (batch["target_xyz"] + self.cfg.goal_noise_m * torch.randn_like(where)) * 10.0
+        return torch.where(forced[:, None], true, where)
 
     def state_token(self, raw: torch.Tensor) -> torch.Tensor:
         """(B, state_dim) raw joint state -> (B, D): normalized values and their mask; headings enter as

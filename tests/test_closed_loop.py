@@ -210,6 +210,11 @@ def test_eval_runs_the_checkpoint_it_is_given_and_will_not_mix_two_in_one_result
     for bad in ("high", "hgih=" + str(other), f"high={tmp_path}"):
         refused = run_hirobot(*args, "--methods", "hi_robot", "--checkpoint", bad)
         assert refused.returncode == 2 and "--checkpoint" in refused.stderr, (bad, refused.stderr[-2000:])
+    # a run cut off mid-write: resuming names the line to delete, and leaves the file as it was
+    out.write_text(before + '{"domain": "table_bus')
+    cut = run_hirobot(*args, "--methods", "hi_robot", "--checkpoint", f"high={other}")
+    assert cut.returncode == 2 and f"{out}:3: not a JSON row" in cut.stderr, cut.stderr[-2000:]
+    assert out.read_text() == before + '{"domain": "table_bus'
 
 
 def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_checked(tmp_path):

@@ -321,6 +321,45 @@ def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
     assert head_error_summary(grocery)["median_cm"] < 15.0
 
 
+def test_the_true_goal_diagnostic_feeds_the_expert_the_point_the_skill_is_about(tmp_path):
+    """``evaluate --true-goal``: a pick's point is its item, a put's the basket where the base has carried
+    it (its real body, not the layout's base-frame number read as a world point), drives have none. Fed to
+    the runner in the head's frame, the head's own estimate gives the very chunk the head would, another
+    point another chunk; the run records the protocol."""
+    import torch
+
+    from hirobot_low import evaluate
+    from hirobot_low.policy import LowLevelRunner
+    from hirobot_sim.expert import SHELF_STOP, pick_label
+    from hirobot_sim.world import World
+
+    world = World("grocery", 1000)
+    world.set_base_pose(*SHELF_STOP)
+    world.settle(0.3)
+    item = world.layout.objects[0]
+    pick = (pick_label(world.layout, item.id), "pick", item.id)
+    assert np.allclose(evaluate.true_goal(world, pick), world.position(item.id))
+    put = ("put the soda in the basket", "place", item.id, "basket")
+    assert np.linalg.norm(evaluate.true_goal(world, put)[:2] - world.position("basket")[:2]) < 0.03
+    assert evaluate.true_goal(world, ("go to the table", "drive", "table")) is None
+    runner = LowLevelRunner("checkpoints/low_grocery", ready_pose=False)
+    images, state = world.images(runner.cfg.cameras), world.state()
+    world.close()
+    noise = torch.randn(1, runner.cfg.horizon, runner.cfg.max_action_dim, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        where = runner.model.encode_prefix(runner.batch(images, state, pick[0]), with_tokens=True)[3][0].numpy() / 10
+    own, _ = runner.chunk(images, state, pick[0], noise=noise)
+    fed, _ = runner.chunk(images, state, pick[0], noise=noise, goal=where)
+    moved, _ = runner.chunk(images, state, pick[0], noise=noise, goal=where + [0.0, 0.2, 0.0])
+    assert np.allclose(own, fed, atol=1e-5) and not np.allclose(own, moved, atol=1e-3)
+
+    ckpt = str(save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt"))
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--domain", "table_bussing", "--checkpoint", ckpt, "--time-scale", "0.05", "--episodes", "1",
+                          "--true-goal", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["run"]["true_goal"] is True
+
+
 def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
     """``--workers`` gives the episodes one process each and the same results as one process; an
     interrupted ``--out`` resumes with the seeds it lacks; another run's or a broken file is refused

@@ -625,7 +625,10 @@ def main(argv=None) -> int:
     use_checkpoints(replaced, *robot)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()] if out.exists() else []
+    try:
+        rows = read_rows(out) if out.exists() else []
+    except ValueError as exc:
+        ap.error(str(exc))
     for r in rows:  # resuming on other weights would put two models' episodes in one table row
         if r["domain"] not in args.domains.split(",") or r["method"] not in args.methods.split(","):
             continue  # a row this run adds nothing to

@@ -9,6 +9,8 @@ Picks start from the ready pose as in the node (``LowLevelRunner``; ``--no-ready
 every demo): a high level may ask for any remaining object, so this measures whether the policy
 follows the command rather than the demos' habit. ``--head-error`` runs no episode: it reads the
 policy's grounding, where its target head puts each object of the layouts (``target_head_estimates``).
+``--true-goal`` feeds the expert each pick's and place's true point in place of that estimate: what
+it still misses is the arms', not the eyes'.
 
   python -m hirobot_low.evaluate --domain table_bussing --checkpoint checkpoints/low_table_bussing --episodes 20 \\
       --workers 2 --out eval_heldout.json
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 
 from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout
+from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout, to_base_frame
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
@@ -65,13 +67,33 @@ def _what(world: World, step: tuple) -> str:
     return what if kind == "pick" else f"{what} -> {step[3].replace('_', ' ')}"
 
 
-def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: float) -> bool:
-    """Let the policy act on one command until its goal holds or its time is up."""
+def true_goal(world: World, step: tuple) -> np.ndarray | None:
+    """The world point a skill is about, as training's targets have it (data.step_targets): a pick's
+    object where it lies now, a place's destination (the basket where the base carries it); None for
+    the others (drives, home, the basket's own pick and put)."""
+    if step[1] not in ("pick", "place") or step[2] == "basket":
+        return None
+    if step[1] == "pick":
+        return np.array(world.position(step[2]), np.float64)
+    c = world.layout.container(step[3])
+    if not c.free:
+        return np.array(c.pos, np.float64)
+    return np.array([*from_base_frame(c.pos[0], c.pos[1], world.base_pose()), c.pos[2]])
+
+
+def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: float, use_true_goal: bool = False) -> bool:
+    """Let the policy act on one command until its goal holds or its time is up. ``use_true_goal``: the
+    expert is conditioned on the skill's true point (taken at its start, as training's) instead of its
+    target head's estimate."""
     steps_left = max(1, int(TIME_LIMIT[step[1]] * time_scale * CONTROL_HZ))
     low, high = world.action_limits()
     executed = None  # the first chunk of a command starts fresh, the next continue it
+    point = true_goal(world, step) if use_true_goal else None
     while steps_left > 0:
-        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0], executed=executed)
+        goal = point
+        if point is not None and world.layout.mobile:  # the head estimates in the base's frame
+            goal = np.array([*to_base_frame(point[0], point[1], world.base_pose()), point[2]])
+        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0], executed=executed, goal=goal)
         executed = REPLAN_EVERY
         for a in actions[:REPLAN_EVERY]:
             world.step(np.clip(a, low, high))
@@ -83,11 +105,12 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
                 time_scale: float = 1.0, shuffle_order: bool = False, home_between_attempts: bool = False,
-                home_before_picks: bool = False) -> dict:
+                home_before_picks: bool = False, true_goal: bool = False) -> dict:
     """One held-out episode under oracle commands; ``time_scale`` shortens every skill's time limit.
     ``home_between_attempts``: a missed pick is retried after "go back to home position" (from the
     pose the demos start a pick from), not from where the miss left the arm. ``home_before_picks``:
     every pick, first attempts too, starts from there (the episode's first starts there anyway).
+    ``true_goal``: picks and places conditioned on their true point (``true_goal``), not the head's.
     The flow's noise is seeded by the episode's seed, so a rerun repeats it."""
     torch.manual_seed(seed)
     world = World(domain, seed)
@@ -108,7 +131,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
         for attempt in range(PICK_ATTEMPTS if kind == "pick" else 1):
             if attempt and home_between_attempts or home_before_picks and kind == "pick" and (attempt or skills):
                 _execute(runner, world, HOME_STEP, time_scale)
-            done = _execute(runner, world, step, time_scale)
+            done = _execute(runner, world, step, time_scale, true_goal)
             if done:
                 break
         done = done or kind == "home"
@@ -237,6 +260,9 @@ def main(argv=None) -> int:
                     help="a mobile base moves as the policy says in arm skills too (policy.BASE_HOLD_COMMANDS)")
     ap.add_argument("--no-ready-pose", action="store_true",
                     help="no scripted move to the ready pose before picks: every command is the learned policy's")
+    ap.add_argument("--true-goal", action="store_true",
+                    help="a diagnostic: the expert conditioned on each pick's and place's true point in place of its "
+                         "target head's estimate, so what is left to miss is the arms'")
     ap.add_argument("--workers", type=int, default=1, help="episodes run in this many processes, one torch thread each")
     ap.add_argument("--head-error", action="store_true",
                     help="run no episode: the target head's x-y error at the ready pose (a mobile base at the shelf stop) on the --episodes layouts")
@@ -262,6 +288,8 @@ def main(argv=None) -> int:
         protocol["home_between_attempts"] = True
     if args.home_before_picks:
         protocol["home_before_picks"] = True
+    if args.true_goal:
+        protocol["true_goal"] = True
     run = {"domain": args.domain, "checkpoint": str(pathlib.Path(args.checkpoint).resolve()), "weights": weights,
            **protocol}
     if ready:  # recorded only where used: files from before it resume

@@ -257,9 +257,12 @@ class FlowVLA(nn.Module):
         return (cache, x, keypoint_logits, where) if with_tokens else cache
 
     def goal_point(self, batch: dict, where: torch.Tensor) -> torch.Tensor:
-        """(B, 3) point the expert is conditioned on, in 0.1 m: the target head's estimate ``where``, or
-        in training, for ``goal_teacher_forcing`` of the samples with a known target, the true point
+        """(B, 3) point the expert is conditioned on, in 0.1 m: the target head's estimate ``where``; the
+        batch's ``goal_xyz`` (B, 3) in m where given (a diagnostic: the arms fed the true point); in
+        training, for ``goal_teacher_forcing`` of the samples with a known target, the true point
         noised (FlowVLAConfig)."""
+        if "goal_xyz" in batch:
+            return batch["goal_xyz"] * 10.0
         if not (self.training and self.cfg.goal_teacher_forcing and "target_xyz" in batch):
             return where
         forced = batch["target_valid"].bool() & (torch.rand(where.shape[0], device=where.device)

@@ -95,11 +95,14 @@ class LowLevelRunner:
                 "text": self.text(command)[None], "state": torch.from_numpy(state)[None]}
 
     def chunk(self, images: dict, state: np.ndarray, command: str, noise: torch.Tensor | None = None,
-              executed: int | None = None, holding: bool | None = None) -> tuple[np.ndarray, float]:
+              executed: int | None = None, holding: bool | None = None,
+              goal: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """(H, action_dim) actions and the inference time in seconds. ``executed``: rows of the latest
         chunk the robot has run since it was made; given, under the same command, the new chunk is
         guided by that chunk's rest. ``holding``: whether the gripper holds an object (its object
         detection; None: not known); a pick that holds is not started over, whatever the time.
+        ``goal``: (3,) point the expert is conditioned on in place of its target head's estimate, in
+        m in the frame the head estimates in (a diagnostic: evaluate --true-goal).
         Raises ValueError for bad input."""
         state = np.asarray(state, dtype=np.float32)[: self.cfg.state_dim]
         if state.shape != (self.cfg.state_dim,):
@@ -128,6 +131,8 @@ class LowLevelRunner:
             if arrived:
                 executed = None  # the pick itself starts fresh, not guided by the scripted hold
         batch = self.batch(images, state, command)
+        if goal is not None:
+            batch["goal_xyz"] = torch.as_tensor(goal, dtype=torch.float32).reshape(1, 3)
         guide = None
         if self.guide_time and executed is not None and self._last is not None and self._last[0] == command \
                 and 0 <= executed < self.cfg.horizon and not command.startswith(self.fresh_commands):

@@ -49,7 +49,8 @@ class FlowVLAConfig:
         and is learned from the same prefix features, the expert learned to find the object through
         attention and to ignore the goal: fed the true point at inference, grocery's grasps held 3 of
         32, as with the head's. The noise keeps it reading the images too, as the head's estimate
-        at inference is a few cm off. 0: the head's estimate always (checkpoints before it).
+        at inference is a few cm off. 0: the head's estimate always (checkpoints before it). Measured
+        in grocery (0.8, 3 cm): no task-progress gain over the same steps without it (README).
       keypoint_camera: a camera fixed in the robot frame (see ``hirobot_sim.scene.FIXED_CAMERAS``) whose
         first keypoint map is trained, with a cross-entropy against a Gaussian at the pixel where the
         commanded object (or destination) is, to find that object ("" for none). This is the direct

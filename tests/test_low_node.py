@@ -338,10 +338,10 @@ def test_the_true_goal_diagnostic_feeds_the_expert_the_point_the_skill_is_about(
     world.settle(0.3)
     item = world.layout.objects[0]
     pick = (pick_label(world.layout, item.id), "pick", item.id)
-    assert np.allclose(evaluate.true_goal(world, pick), world.position(item.id))
+    assert np.allclose(evaluate.true_point(world, pick), world.position(item.id))
     put = ("put the soda in the basket", "place", item.id, "basket")
-    assert np.linalg.norm(evaluate.true_goal(world, put)[:2] - world.position("basket")[:2]) < 0.03
-    assert evaluate.true_goal(world, ("go to the table", "drive", "table")) is None
+    assert np.linalg.norm(evaluate.true_point(world, put)[:2] - world.position("basket")[:2]) < 0.03
+    assert evaluate.true_point(world, ("go to the table", "drive", "table")) is None
     runner = LowLevelRunner("checkpoints/low_grocery", ready_pose=False)
     images, state = world.images(runner.cfg.cameras), world.state()
     world.close()

@@ -187,6 +187,15 @@ class ChunkSamples(torch.utils.data.Dataset):
                 "action_valid": torch.from_numpy(valid)}
 
 
+def in_policy_frame(xyz, state: np.ndarray) -> np.ndarray:
+    """A world point (3,) in the frame the target head estimates in: a mobile base's own (its pose ends
+    the joint state ``state``), the world's for fixed arms."""
+    arms, base = state_layout(len(state))
+    if not base:
+        return np.asarray(xyz)
+    return np.array([*to_base_frame(xyz[0], xyz[1], state[base_dims(arms)]), xyz[2]])
+
+
 def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | None) -> dict:
     """The auxiliary losses' fields of a sample (FlowVLA's docstring) from the world point its command is
     about (None: none), the joint state, the keypoint camera and the point's pixel in each wrist
@@ -197,9 +206,8 @@ def target_fields(xyz, state: np.ndarray, keypoint_camera, wrist_pixels: list | 
         out = {"wrist_pixel": torch.tensor(np.array([p if v else np.zeros(2) for p, v in zip(wrist_pixels, ok)]),
                                            dtype=torch.float32),
                "wrist_pixel_valid": torch.tensor(ok)}
-    arms, base = state_layout(len(state))
-    if xyz is not None and base:  # mobile base: the point in the base's frame
-        xyz = np.array([*to_base_frame(xyz[0], xyz[1], state[base_dims(arms)]), xyz[2]])
+    if xyz is not None:
+        xyz = in_policy_frame(xyz, state)
     pixel = project_to_camera(keypoint_camera, xyz) if xyz is not None and keypoint_camera else None
     pixel_ok = pixel is not None and bool(np.all(np.abs(pixel) < 1.0))
     return {"target_xyz": torch.tensor(xyz if xyz is not None else np.zeros(3), dtype=torch.float32),

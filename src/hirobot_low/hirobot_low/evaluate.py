@@ -32,10 +32,11 @@ import numpy as np
 import torch
 
 from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
-from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout, to_base_frame
+from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout
 from hirobot_sim.tasks import make_task, score_world, tasks_for
 from hirobot_sim.world import CONTROL_HZ, World
 
+from .data import in_policy_frame
 from .policy import LowLevelRunner
 
 REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 50 Hz: the node's 10 Hz)
@@ -67,7 +68,7 @@ def _what(world: World, step: tuple) -> str:
     return what if kind == "pick" else f"{what} -> {step[3].replace('_', ' ')}"
 
 
-def true_goal(world: World, step: tuple) -> np.ndarray | None:
+def true_point(world: World, step: tuple) -> np.ndarray | None:
     """The world point a skill is about, as training's targets have it (data.step_targets): a pick's
     object where it lies now, a place's destination (the basket where the base carries it); None for
     the others (drives, home, the basket's own pick and put)."""
@@ -88,11 +89,9 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     steps_left = max(1, int(TIME_LIMIT[step[1]] * time_scale * CONTROL_HZ))
     low, high = world.action_limits()
     executed = None  # the first chunk of a command starts fresh, the next continue it
-    point = true_goal(world, step) if use_true_goal else None
+    point = true_point(world, step) if use_true_goal else None
     while steps_left > 0:
-        goal = point
-        if point is not None and world.layout.mobile:  # the head estimates in the base's frame
-            goal = np.array([*to_base_frame(point[0], point[1], world.base_pose()), point[2]])
+        goal = None if point is None else in_policy_frame(point, world.state())
         actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0], executed=executed, goal=goal)
         executed = REPLAN_EVERY
         for a in actions[:REPLAN_EVERY]:
@@ -110,7 +109,7 @@ def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None
     ``home_between_attempts``: a missed pick is retried after "go back to home position" (from the
     pose the demos start a pick from), not from where the miss left the arm. ``home_before_picks``:
     every pick, first attempts too, starts from there (the episode's first starts there anyway).
-    ``true_goal``: picks and places conditioned on their true point (``true_goal``), not the head's.
+    ``true_goal``: picks and places conditioned on their true point (``true_point``), not the head's.
     The flow's noise is seeded by the episode's seed, so a rerun repeats it."""
     torch.manual_seed(seed)
     world = World(domain, seed)

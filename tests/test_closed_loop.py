@@ -217,6 +217,31 @@ def test_eval_runs_the_checkpoint_it_is_given_and_will_not_mix_two_in_one_result
     assert out.read_text() == before + '{"domain": "table_bus'
 
 
+def test_rows_record_their_weights_and_new_weights_at_the_same_path_are_not_resumed_on(tmp_path):
+    """A checkpoint shipped anew keeps its path: each row records the digest of the weights it ran on, and a
+    run resuming it on other weights at that path is refused, the file left as it was."""
+    import shutil
+
+    from hirobot_common.checkpoint import weights_digest
+
+    high = tmp_path / "high"
+    shutil.copytree(ROOT / "checkpoints" / "high_no_synthetic", high)
+    out = tmp_path / "results.jsonl"
+    args = ["eval", "--domains", "table_bussing", "--episodes", "1", "--seconds", "2", "--scenarios", "negative",
+            "--methods", "hi_robot", "--workers", "1", "--out", str(out), "--checkpoint", f"high={high}"]
+    assert run_hirobot(*args, timeout=600).returncode == 0
+    (row,) = map(json.loads, out.read_text().splitlines())
+    assert row["weights"] == {"low": weights_digest(ROOT / "checkpoints" / "low_table_bussing"),
+                              "high": weights_digest(high)}
+    assert row["weights"]["high"] != weights_digest(ROOT / "checkpoints" / "high")
+    before = out.read_text()
+    shutil.copy(ROOT / "checkpoints" / "high" / "model.safetensors", high / "model.safetensors")
+    refused = run_hirobot(*args, "--first-seed", "1001")
+    assert refused.returncode == 2 and "weights" in refused.stderr and "another --out" in refused.stderr, \
+        refused.stderr[-2000:]
+    assert out.read_text() == before
+
+
 def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_checked(tmp_path):
     """A grocery row says its low level held the base still in arm skills (policy.BASE_HOLD_COMMANDS);
     resuming it without the hold is refused, while a table bussing run into the same file, which adds

@@ -4,6 +4,7 @@ part and says what is wrong. Shared by the low-level and the high-level policy."
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pathlib
 
@@ -23,6 +24,12 @@ def save_checkpoint(model, path, model_type: str, meta: dict | None = None) -> p
     state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
     save_file(state, str(path / "model.safetensors"))
     return path
+
+
+def weights_digest(path) -> str:
+    """The first 16 hex digits of the sha256 of a checkpoint folder's model.safetensors: what results record,
+    so a run is not resumed on other weights kept at the same path."""
+    return hashlib.sha256((pathlib.Path(path) / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
 def load_checkpoint(path, model_type: str, config_cls, model_cls, what: str, how_to_train: str):

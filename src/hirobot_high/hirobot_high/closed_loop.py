@@ -43,6 +43,7 @@ import time
 import numpy as np
 import torch
 
+from hirobot_common.checkpoint import weights_digest
 from hirobot_low.policy import PICK_RETRY_SECONDS, LowLevelRunner, execution
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, DRIVE_STOPS, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
@@ -118,14 +119,28 @@ def low_checkpoint(domain: str, method: str) -> str:
     return f"low_{domain}_flat_synth" if method == "flat_synth" else f"low_{domain}"
 
 
-def episode_checkpoints(domain: str, method: str) -> dict:
-    """The checkpoints an episode of ``method`` runs on, as its result row records them."""
+def _episode_names(domain: str, method: str) -> dict:
     names = {"low": low_checkpoint(domain, method)}
     if method in HIGH_CHECKPOINTS:
         names["high"] = HIGH_CHECKPOINTS[method]
         if _robot["look"] and domain in LOOK_CHECKPOINTS:
             names["look"] = LOOK_CHECKPOINTS[domain]
-    return {role: recorded_checkpoint(name) for role, name in names.items()}
+    return names
+
+
+def episode_checkpoints(domain: str, method: str) -> dict:
+    """The checkpoints an episode of ``method`` runs on, as its result row records them."""
+    return {role: recorded_checkpoint(name) for role, name in _episode_names(domain, method).items()}
+
+
+@functools.lru_cache(maxsize=None)
+def _digest(path: str) -> str:
+    return weights_digest(path)
+
+
+def episode_weights(domain: str, method: str) -> dict:
+    """{role: weights_digest} of those checkpoints: a path can hold new weights (a checkpoint shipped anew)."""
+    return {role: _digest(checkpoint_path(name)) for role, name in _episode_names(domain, method).items()}
 
 
 # --- scenarios: a prompt and timed interjections, each with what it does to the intent -----------------
@@ -427,7 +442,8 @@ def run_episode(domain: str, method: str, scenario_name: str, seed: int, max_sec
             "violations": violations, "ia": float(np.mean([p["ok"] for p in predictions])) if predictions else None,
             "predictions": predictions, "commands": commands, "failure_frame": failure_frame,
             "high_latency_ms": float(np.median(lat) * 1000) if lat else None,
-            "checkpoints": episode_checkpoints(domain, method), **low.execution,
+            "checkpoints": episode_checkpoints(domain, method), "weights": episode_weights(domain, method),
+            **low.execution,
             "gripper_feedback": _robot["gripper_feedback"], "seconds": max_seconds}
 
 
@@ -636,6 +652,11 @@ def main(argv=None) -> int:
         if r.get("checkpoints", this_run) != this_run:
             ap.error(f"{out} holds {r['domain']} {r['method']} episodes run on {r['checkpoints']}, not on {this_run}: "
                      "give this run another --out")
+        these_weights = episode_weights(r["domain"], r["method"])  # rows from before the field record none
+        that_weights = r.get("weights", {})
+        if any(these_weights.get(role) != digest for role, digest in that_weights.items()):
+            ap.error(f"{out} holds {r['domain']} {r['method']} episodes run on the weights {that_weights}, not on "
+                     f"{these_weights} (a checkpoint shipped anew at the same path): give this run another --out")
         # what the low level does beside its policy, and whether both levels read the gripper (rows from
         # before a field lack it: it was off then)
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import hashlib
 import json
 import multiprocessing
 import os
@@ -31,6 +30,7 @@ import time
 import numpy as np
 import torch
 
+from hirobot_common.checkpoint import weights_digest
 from hirobot_sim.expert import HOME_STEP, SHELF_STOP, base_at, pick_label, plan, shuffled_plan
 from hirobot_sim.scene import arm_joint_dims, from_base_frame, sample_layout
 from hirobot_sim.tasks import make_task, score_world, tasks_for
@@ -281,7 +281,7 @@ def main(argv=None) -> int:
     # a missing or mismatched checkpoint fails here, before any worker starts
     probe = LowLevelRunner(args.checkpoint, ready_pose=not args.no_ready_pose, base_hold=not args.no_base_hold)
     ready = probe.ready is not None
-    weights = hashlib.sha256((pathlib.Path(args.checkpoint) / "model.safetensors").read_bytes()).hexdigest()[:16]
+    weights = weights_digest(args.checkpoint)
     protocol = {"shuffle_order": args.shuffle_order, "time_scale": args.time_scale}
     if args.home_between_attempts:  # recorded only where used: files from before it resume
         protocol["home_between_attempts"] = True

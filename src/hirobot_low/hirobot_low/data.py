@@ -8,6 +8,7 @@ invalid) past the episode's end.
 from __future__ import annotations
 
 import collections
+import sys
 
 import cv2
 import numpy as np
@@ -249,6 +250,7 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
                 raise ValueError("no demo state has the base near the shelf stop to pose the robot in")
         per_world = max(1, n // len(seeds))
         while len(self.images) < n:
+            before = len(self.images)
             world = World(domain, int(rng.choice(seeds)))
             # a label names one object (not "one slice of bread", which names two)
             named = collections.Counter(pick_label(world.layout, o.id) for o in world.layout.objects)
@@ -272,6 +274,8 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
                 poses = [world.camera_poses(state[None], c) for c in cfg.wrist_keypoint_cameras]
                 self.wrist.append([project_point(pos[0], rot[0], fovy, xyz) for pos, rot, fovy in poses])
             world.close()
+            if len(self.images) * 10 // n > before * 10 // n:  # each tenth: 6000 layouts take half an hour
+                print(f"grounding samples: {len(self.images)}/{n} rendered", file=sys.stderr, flush=True)
         self.text_table = text_table(sorted(set(self.labels))) if callable(text_table) else text_table
 
     def __len__(self) -> int:

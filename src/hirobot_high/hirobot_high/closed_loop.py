@@ -20,8 +20,9 @@ without p_gen). Results append to a JSONL file
   hirobot eval --domains table_bussing --episodes 20 --workers 2 --out eval/results.jsonl
   hirobot eval --methods hi_robot --checkpoint high=runs/high_candidate --out runs/candidate/results.jsonl
 
-Each row records the checkpoints it ran on and their weights' digests, how the robot ran (the low level's ready pose and pick
-retry, the gripper feedback) and its simulated seconds; resuming a results file on others is refused.
+Each row records the checkpoints it ran on and their weights' digests, how the robot ran (the low
+level's ready pose and pick retry, the gripper feedback) and its simulated seconds; resuming a results
+file on others is refused.
 A rerun of some methods goes to its own file first; ``--merge`` then puts its rows in place of those
 (domain, method) rows of ``--out``, with their failure frames:
 

@@ -274,7 +274,7 @@ class PosedGroundingSamples(torch.utils.data.Dataset):
                 poses = [world.camera_poses(state[None], c) for c in cfg.wrist_keypoint_cameras]
                 self.wrist.append([project_point(pos[0], rot[0], fovy, xyz) for pos, rot, fovy in poses])
             world.close()
-            if len(self.images) * 10 // n > before * 10 // n:  # each tenth: 6000 layouts take half an hour
+            if len(self.images) * 10 // n > before * 10 // n:  # each tenth: 24000 renders took 15 min
                 print(f"grounding samples: {len(self.images)}/{n} rendered", file=sys.stderr, flush=True)
         self.text_table = text_table(sorted(set(self.labels))) if callable(text_table) else text_table
 

@@ -91,8 +91,9 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     executed = None  # the first chunk of a command starts fresh, the next continue it
     point = true_point(world, step) if use_true_goal else None
     while steps_left > 0:
-        goal = None if point is None else in_policy_frame(point, world.state())
-        actions, _ = runner.chunk(world.images(runner.cfg.cameras), world.state(), step[0], executed=executed, goal=goal)
+        state = world.state()
+        goal = None if point is None else in_policy_frame(point, state)
+        actions, _ = runner.chunk(world.images(runner.cfg.cameras), state, step[0], executed=executed, goal=goal)
         executed = REPLAN_EVERY
         for a in actions[:REPLAN_EVERY]:
             world.step(np.clip(a, low, high))

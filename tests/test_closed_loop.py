@@ -243,8 +243,8 @@ def test_rows_record_their_weights_and_new_weights_at_the_same_path_are_not_resu
 
 
 def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_checked(tmp_path):
-    """A grocery row says its low level held the base still in arm skills (policy.BASE_HOLD_COMMANDS);
-    resuming it without the hold is refused, while a table bussing run into the same file, which adds
+    """A grocery row says its low level held the base still in arm skills (policy.BASE_HOLD_COMMANDS) and
+    started its drives from the ready pose; resuming it without the hold is refused, while a table bussing run into the same file, which adds
     nothing to the grocery rows, goes ahead."""
     out = tmp_path / "results.jsonl"
     args = ["eval", "--episodes", "1", "--seconds", "2", "--scenarios", "negative", "--methods", "oracle",
@@ -252,7 +252,7 @@ def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_c
     result = run_hirobot(*args, "--domains", "grocery", timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     (row,) = map(json.loads, out.read_text().splitlines())
-    assert row["domain"] == "grocery" and row["base_hold"] is True
+    assert row["domain"] == "grocery" and row["base_hold"] is True and row["ready_before_drives"] is True
     refused = run_hirobot(*args, "--domains", "grocery", "--no-base-hold")
     assert refused.returncode == 2 and "base_hold" in refused.stderr, refused.stderr[-2000:]
     bussing = run_hirobot(*args, "--domains", "table_bussing", "--no-base-hold", timeout=600)

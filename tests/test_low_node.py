@@ -237,6 +237,51 @@ def test_runner_starts_picks_from_the_ready_pose():
     world.close()
 
 
+def test_runner_starts_a_drive_from_the_ready_pose_and_never_starts_it_over():
+    """The shipped grocery policy in a real MuJoCo world at the shelf: "go to the table" with an arm away
+    from the ready pose (a missed pick's) first moves the arms there with the base still, then the
+    policy drives; a drive acted on past pick_retry_s is not started over as a pick would be."""
+    import torch
+
+    from hirobot_low.policy import LowLevelRunner, READY_TOLERANCE
+    from hirobot_sim.expert import SHELF_STOP
+    from hirobot_sim.world import World
+
+    runner = LowLevelRunner("checkpoints/low_grocery", pick_retry_s=1.0)
+    plain = LowLevelRunner("checkpoints/low_grocery", ready_pose=False)
+    assert runner.execution["ready_before_drives"] and "ready_before_drives" not in plain.execution
+    joints, base = runner._joint_dims(), slice(14, 16)
+    world = World("grocery", 1000)
+    world.set_base_pose(*SHELF_STOP)
+    world.settle(0.2)
+    noise = torch.randn(1, runner.cfg.horizon, runner.cfg.max_action_dim, generator=torch.Generator().manual_seed(0))
+    drive = "go to the table"
+
+    def chunk(r, executed=None):
+        return r.chunk(world.images(r.cfg.cameras), world.state(), drive, noise=noise, executed=executed)[0]
+
+    assert np.array_equal(chunk(runner), chunk(plain))  # at the ready pose the drive is the policy's at once
+    world.set_arm_configuration(1, runner.ready[7:13] + np.array([0.5, 0.4, -0.4, 0.3, 0.2, 0.5], dtype=np.float32))
+    world.settle(0.2)
+    moves, executed = 0, None
+    while True:
+        a = chunk(runner, executed)
+        if np.abs(a[:, base]).max() > 0:
+            break  # arrived: the policy drives
+        assert moves < 20, "the scripted move never ended"
+        for row in a[:5]:
+            world.step(row)
+        moves, executed = moves + 1, 5
+    assert 10 <= moves <= 14 and np.abs(world.state()[joints] - runner.ready[joints]).max() < READY_TOLERANCE
+    for _ in range(15):  # 1.5 s of driving, past the 1 s a pick is given
+        for row in a[:5]:
+            world.step(row)
+        a = chunk(runner, 5)
+        assert np.abs(a[:, base]).max() > 0
+    assert runner.retries == 0
+    world.close()
+
+
 def test_runner_retries_a_missed_pick_from_the_ready_pose():
     """The shipped policy in a real MuJoCo world: a pick the policy has acted on for pick_retry_s starts
     over with the scripted move to the ready pose (grippers open); a put never does, and 0 turns it off."""
@@ -393,9 +438,10 @@ def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
     assert broken.read_text() == '{"episodes": ['
 
 
-def test_a_grocery_evaluation_records_the_drive_limit_and_the_base_hold(tmp_path, capsys):
-    """A domain with drives records the drive's time limit and the base hold with its results, so a file
-    run under the old 8 s limit, or without the hold, is not resumed into a new run's numbers."""
+def test_a_grocery_evaluation_records_the_drive_limit_the_base_hold_and_the_drives_start(tmp_path, capsys):
+    """A domain with drives records the drive's time limit, the base hold and the drives' start from the
+    ready pose with its results, so a file run under the old 8 s limit, without the hold, or with drives
+    started wherever the arm was, is not resumed into a new run's numbers."""
     from hirobot_low import evaluate
 
     out = tmp_path / "eval.json"
@@ -403,9 +449,11 @@ def test_a_grocery_evaluation_records_the_drive_limit_and_the_base_hold(tmp_path
     assert evaluate.main(common + ["--out", str(out)]) == 0
     done = json.loads(out.read_text())
     assert done["run"]["drive_limit_s"] == evaluate.TIME_LIMIT["drive"] and done["run"]["base_hold"] is True
-    older = dict(done, run={k: v for k, v in done["run"].items() if k != "drive_limit_s"})
-    out.write_text(json.dumps(older))
-    assert evaluate.main(common + ["--out", str(out)]) == 2
-    assert "holds another run" in capsys.readouterr().err
+    assert done["run"]["ready_before_drives"] is True
+    for field in ("drive_limit_s", "ready_before_drives"):
+        older = dict(done, run={k: v for k, v in done["run"].items() if k != field})
+        out.write_text(json.dumps(older))
+        assert evaluate.main(common + ["--out", str(out)]) == 2
+        assert "holds another run" in capsys.readouterr().err
     assert evaluate.main(common + ["--no-base-hold", "--out", str(tmp_path / "free.json")]) == 0
     assert "base_hold" not in json.loads((tmp_path / "free.json").read_text())["run"]

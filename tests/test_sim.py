@@ -185,6 +185,33 @@ def test_expert_starts_every_pick_from_the_start_pose_when_asked():
     assert "go back to home position" not in [s.label for s in plain.segments][:-1]  # off: as before
 
 
+def test_expert_starts_every_drive_from_the_start_pose_when_asked():
+    """The drive back to the table otherwise starts wherever the last put left the arm, and the runner
+    starts a drive from the start pose (hirobot_low.policy.READY_COMMANDS)."""
+    from hirobot_sim.expert import run_task
+    from hirobot_sim.scene import READY_TOLERANCE, arm_joint_dims
+
+    def record(**flags):
+        world = World("grocery", 5, render=False)
+        spec = make_task(world.layout, tasks_for(world.layout)[0])
+        states = []
+        expert = run_task(world, spec, rng=np.random.default_rng(5), ready_before_picks=True,
+                          on_step=lambda a, label: states.append(world.state()), **flags)
+        assert score_world(spec, world).success, flags
+        return states, expert.segments
+
+    joints = [d for arm in range(2) for d in arm_joint_dims(arm)]
+    start = World("grocery", 5, render=False).state()
+    for ready in (True, False):
+        states, segments = record(ready_before_drives=ready)
+        drives = [i for i, seg in enumerate(segments) if seg.label.startswith("go to ")]
+        assert [segments[i].label for i in drives] == ["go to the shelf", "go to the table"]
+        back = segments[drives[1]]
+        assert (segments[drives[1] - 1].label == "go back to home position") == ready
+        at_ready = np.abs(states[back.start][joints] - start[joints]).max() < READY_TOLERANCE
+        assert at_ready == ready, "without the flag the drive back starts where the last put left the arm"
+
+
 def test_expert_drives_with_noise_and_records_the_way_back():
     """The grocery policy turns past the table's heading and never comes back: no demo shows it. With
     drive noise (DART) the base overshoots and the expert's recorded commands bring it back; the noise

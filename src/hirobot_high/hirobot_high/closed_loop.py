@@ -665,6 +665,7 @@ def main(argv=None) -> int:
                     "gripper_feedback": _robot["gripper_feedback"]}
         that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
                     **({"base_hold": True} if r.get("base_hold") else {}),
+                    **({"ready_before_drives": True} if r.get("ready_before_drives") else {}),
                     "gripper_feedback": r.get("gripper_feedback", False)}
         if that_low != this_low:
             ap.error(f"{out} holds {r['domain']} {r['method']} episodes run with the low level's {that_low}, not {this_low}: "

@@ -182,7 +182,8 @@ def done_step(ep: Episode, seg: dict, step: tuple, layout) -> int | None:
 def planned_segments(ep: Episode):
     """(layout, segment, commands done before it, its plan step) for each skill segment of a demo that
     its task's plan holds; injected corrective primitives are not high-level decisions and are left out,
-    nor are the moves to the start pose before picks (``--ready-before-picks``: homes before the last)."""
+    nor are the moves to the start pose before picks and drives (``--ready-before-picks``,
+    ``--ready-before-drives``: homes before the last)."""
     layout = sample_layout(ep.domain, ep.seed)
     steps = {step[0]: step for step in plan(layout, ep.task)}
     planned = [seg for seg in ep.segments if seg["label"] in steps]

@@ -296,8 +296,9 @@ def main(argv=None) -> int:
         run["ready_pose"] = True
     if sample_layout(args.domain, args.first_seed).mobile:  # a domain with drives: the limit they had
         run["drive_limit_s"] = TIME_LIMIT["drive"]
-    if probe.execution.get("base_hold"):
-        run["base_hold"] = True
+    for recorded in ("base_hold", "ready_before_drives"):  # only where used: files from before them resume
+        if probe.execution.get(recorded):
+            run[recorded] = True
     out = pathlib.Path(args.out) if args.out else None
     try:
         episodes = read_results(out, run) if out else []

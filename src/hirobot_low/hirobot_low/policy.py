@@ -25,8 +25,12 @@ FRESH_COMMANDS = ("go to ",)
 # wherever the put before it ended; on 100 held-out seeds the policy took 68% of first picks and 14% of the
 # others, and with the arm put back in that pose before each pick 25 of 32 later ones (README). So a
 # pick that starts away from it is preceded by a scripted joint-space move there, and "go back to home
-# position" is that move: the learned policy acts only from where its demos acted.
-READY_COMMANDS = ("pick up ",)
+# position" is that move: the learned policy acts only from where its demos acted. A mobile base's drives
+# too, where the demos record them so (``demos generate --ready-before-drives``): a grocery drive back to
+# the table after a missed pick started from wherever that left the arm, and reached the table in 14 of
+# 52 such episodes against 6 of 7 after a put (oracle commands, 60 held-out seeds).
+PICK_COMMANDS = ("pick up ",)
+READY_COMMANDS = (*PICK_COMMANDS, "go to ")
 HOME_COMMAND = "go back to home position"
 # A pick the policy has acted on this long under one command has missed (a grasp takes it 2-3 s, and the
 # high level then asks for the put): it starts over, from the ready pose again, as the skill evaluation
@@ -38,28 +42,30 @@ CONTROL_HZ = 50
 # velocities is not zero (grocery, picks at the shelf: turn rate 0.04 rad/s median, up to 0.35), and over
 # a 5 s pick it turned the base up to 0.33 rad, carrying the item 16 cm across the gripper's path: under
 # these commands the runner holds the base still (README).
-BASE_HOLD_COMMANDS = (*READY_COMMANDS, "put ", HOME_COMMAND)
+BASE_HOLD_COMMANDS = (*PICK_COMMANDS, "put ", HOME_COMMAND)
 
 
 def execution(meta: dict, ready_pose: bool = True, pick_retry_s: float = PICK_RETRY_SECONDS,
               base_hold: bool = True) -> dict:
     """What a runner on a checkpoint with this ``meta`` (its config.json's) does beside its learned
     policy, as evaluation results record it: {"ready_pose": bool, "pick_retry_s": seconds, 0 never}, and
-    for a mobile base held still in arm skills, "base_hold": True (recorded only where used: results
-    from before it read the same). The first two need the checkpoint's ``ready_state``."""
+    for a mobile base held still in arm skills, "base_hold": True, and for one whose drives start from
+    the ready pose too, "ready_before_drives": True (each recorded only where used: results from before
+    it read the same). All but base_hold need the checkpoint's ``ready_state``."""
     if pick_retry_s < 0:
         raise ValueError(f"pick_retry_s must be 0 (never) or more, not {pick_retry_s}")
     ready = bool(ready_pose) and meta.get("ready_state") is not None
     mobile = meta.get("ready_state") is not None and state_layout(len(meta["ready_state"]))[1]
     return {"ready_pose": ready, "pick_retry_s": float(pick_retry_s) if ready else 0.0,
-            **({"base_hold": True} if base_hold and mobile else {})}
+            **({"base_hold": True} if base_hold and mobile else {}),
+            **({"ready_before_drives": True} if ready and mobile else {})}
 
 
 class LowLevelRunner:
     """``guide_time``: replanning under the same command starts each chunk from the rest of the previous
     one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09),
     except for commands that start with one of ``fresh_commands``. ``ready_pose``: picks start from the
-    pose the demos' first picks start from (``READY_COMMANDS``), reached by a scripted move; off, or for a
+    pose the demos' first picks start from (``READY_COMMANDS``: drives too), reached by a scripted move; off, or for a
     checkpoint without a ``ready_state``, every command is the learned policy's. ``pick_retry_s``: a pick
     the policy has acted on this long without the command changing starts over from the ready pose
     (needs it; 0: never). ``base_hold``: a mobile base's velocities are 0 under ``BASE_HOLD_COMMANDS``."""
@@ -117,7 +123,7 @@ class LowLevelRunner:
             retry_s = self.execution["pick_retry_s"]
             # the high level may be slow to ask for the put: a grasp that holds is not a miss (started
             # over, the move's open grippers dropped it: closed loop, README)
-            retry = retry_s > 0 and not holding and command.startswith(READY_COMMANDS) \
+            retry = retry_s > 0 and not holding and command.startswith(PICK_COMMANDS) \
                 and self._acted >= retry_s * CONTROL_HZ
             if new_command or retry:
                 self._acted = 0

@@ -39,11 +39,12 @@ def episode_name(domain: str, seed: int) -> str:
 
 def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str | None = None,
                    compression: str = "zstd", primitive_prob: float = 0.15, prelude=None,
-                   shuffle_order: bool = False, ready_before_picks: bool = False, drive_noise: float = 0.0) -> dict:
+                   shuffle_order: bool = False, ready_before_picks: bool = False, drive_noise: float = 0.0,
+                   ready_before_drives: bool = False) -> dict:
     """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary.
     ``shuffle_order``: the objects in a random order (seeded by ``seed``), not the plan's farthest first.
     ``ready_before_picks``: every pick starts from the start pose, as the low level's runner starts one
-    (``run_task``). ``drive_noise``: the base's drives executed noisily, the clean commands recorded
+    (``run_task``), and with ``ready_before_drives`` every drive too. ``drive_noise``: the base's drives executed noisily, the clean commands recorded
     (DART; ``Expert``; seeded by ``seed``).
 
     ``prelude(world, spec) -> (plan step, cutting-board stack, note)`` runs first, unrecorded (e.g. a
@@ -117,7 +118,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
         order_rng = np.random.default_rng([seed, 1]) if shuffle_order else None
         expert = run_task(world, spec, rng=np.random.default_rng(seed), on_step=on_step, primitive_prob=primitive_prob,
                           start=start, stack=stack, order_rng=order_rng, ready_before_picks=ready_before_picks,
-                          drive_noise=drive_noise, noise_rng=np.random.default_rng([seed, 2]))
+                          drive_noise=drive_noise, noise_rng=np.random.default_rng([seed, 2]),
+                          ready_before_drives=ready_before_drives)
         result = score_world(spec, world)
         segments = [{"label": s.label, "start": s.start, "end": s.end} for s in expert.segments]
         summary = {"domain": domain, "seed": seed, "task": task, "success": result.success,
@@ -132,6 +134,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
             writer.custom_data["shuffle_order"] = "true"
         if ready_before_picks:
             writer.custom_data["ready_before_picks"] = "true"
+        if ready_before_drives:
+            writer.custom_data["ready_before_drives"] = "true"
         if drive_noise:
             writer.custom_data["drive_noise"] = str(drive_noise)
     finally:

@@ -480,13 +480,16 @@ def run_step(expert: Expert, step: tuple, spec: TaskSpec, stack: list) -> bool:
 
 def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_prob: float = 0.15,
              start: int = 0, stop: int | None = None, stack: list | None = None, order_rng=None,
-             ready_before_picks: bool = False, drive_noise: float = 0.0, noise_rng=None) -> Expert:
+             ready_before_picks: bool = False, drive_noise: float = 0.0, noise_rng=None,
+             ready_before_drives: bool = False) -> Expert:
     """Run the oracle plan's steps ``start``..``stop`` (default: to the end) from whatever state the
     world is in, retrying a failed grasp once. ``stack``: what is on the cutting board (updated).
     ``order_rng``: the plan in a random order of its objects (``shuffled_plan``). ``ready_before_picks``:
     a pick (or its retry) that finds an arm away from the start pose is preceded by ``to_ready``, labelled
     "go back to home position", as the low level's runner does it; else only an episode's first pick
-    starts there, and in sandwich that is always the left slice of bread. ``drive_noise``, ``noise_rng``:
+    starts there, and in sandwich that is always the left slice of bread. ``ready_before_drives``: a drive
+    too (without it the drive back to the table starts wherever the last put left the arm, and a
+    policy's drive after a missed pick from wherever that left it). ``drive_noise``, ``noise_rng``:
     the base's drives executed noisily (Expert). Returns the expert."""
     expert = Expert(world, rng, on_step, primitive_prob, drive_noise, noise_rng)
     stack = [] if stack is None else stack
@@ -495,7 +498,8 @@ def run_task(world: World, spec: TaskSpec, rng=None, on_step=None, primitive_pro
         steps = shuffled_plan(steps, order_rng)
     for step in steps[start:stop]:
         for _ in range(2 if step[1] == "pick" else 1):
-            if ready_before_picks and step[1] == "pick" and expert.away_from_ready():
+            if (ready_before_picks and step[1] == "pick" or ready_before_drives and step[1] == "drive") \
+                    and expert.away_from_ready():
                 expert.to_ready()
             if run_step(expert, step, spec, stack):
                 break

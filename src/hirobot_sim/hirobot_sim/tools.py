@@ -43,17 +43,18 @@ def _generate_one(job):
 
 
 def generate(domain: str, n: int, out: str, workers: int = 2, first_seed: int = 0, task: str | None = None,
-             shuffle_order: bool = False, ready_before_picks: bool = False, drive_noise: float = 0.0) -> list:
+             shuffle_order: bool = False, ready_before_picks: bool = False, drive_noise: float = 0.0,
+             ready_before_drives: bool = False) -> list:
     """Generate episodes first_seed .. first_seed+n-1, skipping those already complete (resume).
     ``shuffle_order``: each demo takes its objects in a random order; ``ready_before_picks``: each pick
-    starts from the start pose; ``drive_noise``: the base's drives executed noisily (record_episode)."""
+    starts from the start pose, and with ``ready_before_drives`` each drive; ``drive_noise``: the base's drives executed noisily (record_episode)."""
     from .episodes import episode_name
 
     out_dir = pathlib.Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = range(first_seed, first_seed + n)
     options = {"task": task, "shuffle_order": shuffle_order, "ready_before_picks": ready_before_picks,
-               "drive_noise": drive_noise}
+               "drive_noise": drive_noise, **({"ready_before_drives": True} if ready_before_drives else {})}
     todo = [(domain, s, str(out_dir), options) for s in seeds if not (out_dir / episode_name(domain, s) / "metadata.yaml").is_file()]
     if len(todo) < n:
         print(f"resuming: {n - len(todo)} of {n} episodes already in {out_dir}", file=sys.stderr)
@@ -135,6 +136,8 @@ def main(argv=None) -> int:
     g.add_argument("--ready-before-picks", action="store_true",
                    help="every pick starts from the start pose, reached by a scripted joint move (labelled "
                         "'go back to home position'), as the low level's runner starts one (own folder too)")
+    g.add_argument("--ready-before-drives", action="store_true",
+                   help="every drive starts from the start pose too, as the low level's runner starts one (own folder too)")
     g.add_argument("--drive-noise", type=float, default=0.0, metavar="RAD_S",
                    help="the base's drives executed with this much correlated turn-rate noise while the clean "
                         "commands are recorded (DART: demos of coming back from an overshoot; own folder too)")
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "generate":
         results = generate(args.domain, args.n, args.out, args.workers, args.first_seed, args.task, args.shuffle_order,
-                           args.ready_before_picks, args.drive_noise)
+                           args.ready_before_picks, args.drive_noise, args.ready_before_drives)
         errors = [r for r in results if "error" in r]
         for r in errors[:5]:
             print(f"seed {r['seed']}: {r['error']}", file=sys.stderr)

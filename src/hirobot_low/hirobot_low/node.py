@@ -4,8 +4,8 @@ Subscribes /hirobot/camera/<cam>/image_raw (the checkpoint's cameras), /hirobot/
 /hirobot/command; publishes /hirobot/action_chunk stamped with the time of the joint state it used.
 A new command triggers an inference at once; under the same command each chunk is guided by the
 rest of the previous one (parameter ``guide_time``, 0: off; ``fresh_commands``: never for these, the
-base's drives; LowLevelRunner; ``ready_pose``: a pick that starts away from the demos' start pose is
-preceded by a scripted move there, and "go back to home position" is that move; ``pick_retry_s``: a pick
+base's drives; LowLevelRunner; ``ready_pose``: a pick or a drive that starts away from the demos' start
+pose is preceded by a scripted move there, and "go back to home position" is that move; ``pick_retry_s``: a pick
 acted on this long under one command starts over from there, 0: never). Missing cameras, odd
 image sizes or encodings and NaN states are logged and skipped; the node keeps running. Logs chunk
 latency p50/p95 every 10 s.

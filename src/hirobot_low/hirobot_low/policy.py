@@ -26,9 +26,9 @@ FRESH_COMMANDS = ("go to ",)
 # others, and with the arm put back in that pose before each pick 25 of 32 later ones (README). So a
 # pick that starts away from it is preceded by a scripted joint-space move there, and "go back to home
 # position" is that move: the learned policy acts only from where its demos acted. A mobile base's drives
-# too, where the demos record them so (``demos generate --ready-before-drives``): a grocery drive back to
-# the table after a missed pick started from wherever that left the arm, and reached the table in 14 of
-# 52 such episodes against 6 of 7 after a put (oracle commands, 60 held-out seeds).
+# too (their demos: ``demos generate --ready-before-drives``): a grocery drive back to the table after a
+# missed pick started from wherever that left the arms, and reached the table in 14 of 52 such episodes
+# against 6 of 7 after a put; from the ready pose, 60 of 60 (oracle commands, 60 held-out seeds, README).
 PICK_COMMANDS = ("pick up ",)
 READY_COMMANDS = (*PICK_COMMANDS, "go to ")
 HOME_COMMAND = "go back to home position"

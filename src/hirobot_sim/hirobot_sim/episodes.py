@@ -44,8 +44,8 @@ def record_episode(domain: str, seed: int, out_dir: str | os.PathLike, task: str
     """Run the expert on (domain, seed, task) and write the episode bag. Returns its summary.
     ``shuffle_order``: the objects in a random order (seeded by ``seed``), not the plan's farthest first.
     ``ready_before_picks``: every pick starts from the start pose, as the low level's runner starts one
-    (``run_task``), and with ``ready_before_drives`` every drive too. ``drive_noise``: the base's drives executed noisily, the clean commands recorded
-    (DART; ``Expert``; seeded by ``seed``).
+    (``run_task``), and with ``ready_before_drives`` every drive too. ``drive_noise``: the base's drives
+    executed noisily, the clean commands recorded (DART; ``Expert``; seeded by ``seed``).
 
     ``prelude(world, spec) -> (plan step, cutting-board stack, note)`` runs first, unrecorded (e.g. a
     policy acting for a while, for DAgger-style recovery demos); the expert records from the state it

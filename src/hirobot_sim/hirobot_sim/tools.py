@@ -47,7 +47,8 @@ def generate(domain: str, n: int, out: str, workers: int = 2, first_seed: int = 
              ready_before_drives: bool = False) -> list:
     """Generate episodes first_seed .. first_seed+n-1, skipping those already complete (resume).
     ``shuffle_order``: each demo takes its objects in a random order; ``ready_before_picks``: each pick
-    starts from the start pose, and with ``ready_before_drives`` each drive; ``drive_noise``: the base's drives executed noisily (record_episode)."""
+    starts from the start pose, and with ``ready_before_drives`` each drive; ``drive_noise``: the base's
+    drives executed noisily (record_episode)."""
     from .episodes import episode_name
 
     out_dir = pathlib.Path(out)

@@ -70,6 +70,15 @@ class Proc:
     def wait(self, timeout: float = 20.0) -> int:
         return self.popen.wait(timeout=timeout)
 
+    def stop(self, timeout: float = 20.0) -> int:
+        """Ctrl-C and wait: a node that shuts down cleanly leaves the ROS graph at once, while a killed
+        one's endpoints linger and can swallow what a node started after it should get."""
+        self.signal(signal.SIGINT)
+        try:
+            return self.wait(timeout)
+        finally:
+            self.kill()
+
     def kill(self) -> None:
         if self.popen.poll() is None:
             try:

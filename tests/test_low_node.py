@@ -70,7 +70,7 @@ def test_node_continues_the_chunk_under_way(spawn, tmp_path):
             pair_gaps.append(np.abs(np.asarray(b["data"]).reshape(10, 7)[:len(prev)] - prev).mean())
         assert len(pair_gaps) >= 5, [r["stamp"] for r in got]
         gaps[guide_time] = float(np.mean(pair_gaps))
-        low.kill()  # the next node must be the only publisher
+        assert low.stop() == 0, low.text()  # the next node must be the only publisher
     assert gaps[0.5] < 0.75 * gaps[0.0], gaps
 
 
@@ -86,8 +86,9 @@ def test_node_survives_without_cameras_and_with_bad_states(spawn, tmp_path):
     ckpt = save_checkpoint(FlowVLA(FlowVLAConfig(**TINY)), tmp_path / "ckpt")
     low = spawn([executable_path("hirobot_low", "low_level"), "--ros-args", "-p", f"checkpoint:={ckpt}"], "low")
     low.wait_for("low level ready")
-    spawn(peer("joint-state", "--positions", ",".join(["0"] * 7), "--seconds", "20"))
     assert spawn(peer("command", "--skill", "pick up the cup")).wait(30) == 0
+    low.wait_for("no joint state on /hirobot/joint_states yet: no chunk", timeout=20)
+    spawn(peer("joint-state", "--positions", ",".join(["0"] * 7), "--seconds", "20"))
     low.wait_for("no recent image from shoulder, wrist: no chunk", timeout=20)
     assert low.popen.poll() is None
 

@@ -97,8 +97,7 @@ def test_round_trip_over_the_audio_topic(spawn, tmp_path):
         while time.monotonic() < deadline and stt.text().count("heard ") + stt.text().count("not understood") < len(wavs):
             time.sleep(0.5)
         results[name] = aligned_accuracy(refs, heard(out))
-        stt.kill()
-        time.sleep(1.0)
+        assert stt.stop() == 0, stt.text()
     print(f"word accuracy over {len(refs)} phrases x 2 voices: clean {results['clean']:.3f}, "
           f"10 dB noise {results['noise_10db']:.3f}")
     assert results["clean"] >= FLOOR_CLEAN and results["noise_10db"] >= FLOOR_NOISY, results

@@ -91,7 +91,10 @@ class LowLevelNode(Node):
             self.infer()  # a new command is acted on now, not at the next tick
 
     def infer(self) -> None:
-        if self.command is None or self.state is None or not self.command.skill:
+        if self.command is None or not self.command.skill:
+            return
+        if self.state is None:
+            self.warn("state", f"no joint state on {topics.JOINT_STATES} yet: no chunk")
             return
         now = time.monotonic()
         stale = [c for c in self.runner.cfg.cameras if c not in self.images or now - self.images[c][0] > self.max_image_age]

@@ -223,6 +223,29 @@ def publish_audio(args) -> int:
     return 0
 
 
+def busy_node(args) -> int:
+    """spin_node() on a node whose timer spends nearly all its time publishing, as the low level's
+    inference does, so a Ctrl-C lands in the middle of a callback."""
+    from rclpy.node import Node
+    from std_msgs.msg import String
+
+    from hirobot_common.ros_util import spin_node
+
+    class Busy(Node):
+        def __init__(self):
+            super().__init__("test_busy")
+            self.pub = self.create_publisher(String, "/test/busy", 10)
+            self.create_timer(0.01, self.burst)
+            print("READY", flush=True)
+
+        def burst(self) -> None:
+            end = time.monotonic() + 0.05
+            while time.monotonic() < end:
+                self.pub.publish(String(data="x" * 1000))
+
+    return spin_node(Busy)
+
+
 def listen(args) -> int:
     with ros_context():
         node = rclpy.create_node("test_listener")
@@ -301,6 +324,8 @@ def main(argv=None) -> int:
     p.add_argument("--positions", required=True, help="comma-separated, e.g. 0,0,nan")
     p.add_argument("--seconds", type=float, default=5.0)
     p.set_defaults(func=joint_state)
+    p = sub.add_parser("busy-node")
+    p.set_defaults(func=busy_node)
     p = sub.add_parser("listen")
     p.add_argument("--topic", required=True)
     p.add_argument("--type", required=True)

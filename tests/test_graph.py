@@ -99,6 +99,21 @@ def record(spawn, bag, *topics, flush_period=0.5):
     return rec
 
 
+def test_ctrl_c_in_the_middle_of_a_callback_is_a_clean_exit(spawn):
+    """SIGINT lets rclpy shut the context down under a running callback, whose next publish then fails:
+    that is the stop the user asked for, not a crash with a traceback and exit 1. The node starts with
+    SIGINT ignored, as a shell's background job does, so no KeyboardInterrupt comes first to hide it."""
+    def background_job():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    for attempt in range(3):
+        busy = spawn(peer("busy-node"), f"busy{attempt}", preexec_fn=background_job)
+        busy.wait_for("READY")
+        time.sleep(0.5)
+        assert busy.stop() == 0, busy.text()
+        assert "Traceback" not in busy.text(), busy.text()
+
+
 def test_recorded_bag_reads_back_message_for_message(spawn, tmp_path):
     bag = tmp_path / "live"
     topics = [TOPICS[k][0] for k in ("chatter", "camera", "chunk")]

@@ -127,6 +127,10 @@ def spin_node(node_factory: Callable[[], Node], args=None) -> int:
             rclpy.spin(node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except Exception:
+            if rclpy.ok():
+                raise
+            # Ctrl-C shut the context down under a running callback, whose publish then failed: a clean stop
         finally:
             close = getattr(node, "close", None)
             if close:

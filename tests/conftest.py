@@ -72,7 +72,7 @@ class Proc:
 
     def stop(self, timeout: float = 20.0) -> int:
         """Ctrl-C and wait: a node that shuts down cleanly leaves the ROS graph at once, while a killed
-        one's endpoints linger and can swallow what a node started after it should get."""
+        one's endpoints may linger (the likely cause of a node started after it missing its command)."""
         self.signal(signal.SIGINT)
         try:
             return self.wait(timeout)

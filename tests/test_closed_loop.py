@@ -245,8 +245,7 @@ def test_rows_record_their_weights_and_new_weights_at_the_same_path_are_not_resu
 def test_grocery_rows_record_the_base_hold_and_only_the_rows_a_run_adds_to_are_checked(tmp_path):
     """A grocery row says its low level held the base still in arm skills (policy.BASE_HOLD_COMMANDS) and
     started its drives from the ready pose; resuming it without the hold is refused, while a table
-    bussing run into the same file, which adds
-    nothing to the grocery rows, goes ahead."""
+    bussing run into the same file, which adds nothing to the grocery rows, goes ahead."""
     out = tmp_path / "results.jsonl"
     args = ["eval", "--episodes", "1", "--seconds", "2", "--scenarios", "negative", "--methods", "oracle",
             "--workers", "1", "--out", str(out)]

@@ -337,6 +337,29 @@ def test_closed_loop_evaluation_runs_and_scores(tmp_path):
     assert abs(homed["sim_seconds"] - ep["sim_seconds"] - picks * 0.3) < 0.05, (homed["sim_seconds"], ep["sim_seconds"])
 
 
+def test_a_pick_is_over_once_its_object_is_held_and_lifted_as_its_demo_segment_ends():
+    """The oracle hands over to the next command where a pick's demos end it, after the lift: at the
+    grasp's first instant the gripper is half closed on an object still down, where no put's demo
+    starts (the grocery basket was let go there and jammed in the table)."""
+    from hirobot_low.evaluate import PICK_LIFT_M, skill_done
+    from hirobot_sim.expert import Expert, pick_label
+    from hirobot_sim.world import World
+
+    world = World("table_bussing", 1000, render=False)
+    obj = world.layout.objects[0].id
+    step = (pick_label(world.layout, obj), "pick", obj)
+    start_z = float(world.position(obj)[2])
+    seen = []  # per control step: (held, done by the lift rule, done by the grasp alone)
+    expert = Expert(world, on_step=lambda action, label: seen.append(
+        (obj in world.held, skill_done(world, step, start_z), skill_done(world, step))))
+    assert expert.pick(obj, step[0])
+    world.close()
+    held, lifted, grasped = (np.array(column) for column in zip(*seen))
+    first_held = int(np.argmax(held))
+    assert held.any() and np.array_equal(grasped, held)
+    assert not lifted[: first_held + 5].any() and lifted[-1]  # done a lift (>= 0.1 s) after the grasp, in the demo
+
+
 def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
     """The shipped bussing policy's target head, read at the ready pose on held-out layouts, puts most
     pick commands' object nearer it than any other object of the layout (it follows the words, not one

@@ -45,12 +45,19 @@ REPLAN_EVERY = 5            # control steps executed from each chunk (0.1 s at 5
 # own noisy demos of that drive take 8.7 s median: README)
 TIME_LIMIT = {"pick": 5.0, "place": 4.0, "drive": 12.0, "home": 3.0}
 PICK_ATTEMPTS = 2
+# A pick is over once its object is held and lifted this far, as its demo segment ends (grasp, then lift):
+# switching at the grasp's first instant handed the next command a half-closed gripper on an object
+# still down, a state no put's demo starts from (docs/experiments.md)
+PICK_LIFT_M = 0.03
 
 
-def skill_done(world: World, step: tuple) -> bool:
+def skill_done(world: World, step: tuple, start_z: float | None = None) -> bool:
+    """Whether a skill's goal holds: a pick's object held (and, given its height at the skill's start
+    ``start_z``, lifted PICK_LIFT_M above it), a place's object let go in its destination, a drive's
+    base at its stop; home never (it runs its time)."""
     kind = step[1]
     if kind == "pick":
-        return step[2] in world.held
+        return step[2] in world.held and (start_z is None or world.position(step[2])[2] >= start_z + PICK_LIFT_M)
     if kind == "place":
         obj, dest = step[2], step[3]
         return obj not in world.held and (world.in_container(obj, dest) if obj != "basket" else world.in_container("basket", dest))
@@ -90,6 +97,7 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
     low, high = world.action_limits()
     executed = None  # the first chunk of a command starts fresh, the next continue it
     point = true_point(world, step) if use_true_goal else None
+    start_z = float(world.position(step[2])[2]) if step[1] == "pick" else None
     while steps_left > 0:
         state = world.state()
         goal = None if point is None else in_policy_frame(point, state)
@@ -98,9 +106,9 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
         for a in actions[:REPLAN_EVERY]:
             world.step(np.clip(a, low, high))
             steps_left -= 1
-            if skill_done(world, step):
+            if skill_done(world, step, start_z):
                 return True
-    return False
+    return skill_done(world, step)  # a pick held at the end but not yet lifted took all the same
 
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
@@ -294,6 +302,7 @@ def main(argv=None) -> int:
            **protocol}
     if ready:  # recorded only where used: files from before it resume
         run["ready_pose"] = True
+    run["pick_lift_m"] = PICK_LIFT_M  # picks ended at the grasp before: those files are another protocol
     if sample_layout(args.domain, args.first_seed).mobile:  # a domain with drives: the limit they had
         run["drive_limit_s"] = TIME_LIMIT["drive"]
     for recorded in ("base_hold", "ready_before_drives"):  # only where used: files from before them resume

@@ -416,3 +416,28 @@ def test_an_item_on_the_shelf_is_not_in_the_basket_pushed_under_it():
     world.step(world.hold_action())
     assert dropped in world.attached  # at rest in it, it rides along
     world.close()
+
+
+def test_a_held_basket_pressed_into_the_table_and_let_go_rests_on_it():
+    """A held object moves with the hand through anything: a put 4 cm too low had the basket's floor
+    under the table top, and let go there it stayed jammed in the table, off its top (the grocery
+    policy's failed puts on the table). Let go, it rests on the surface that would have stopped it."""
+    from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, TABLE_STOP, Expert
+
+    ends = {}
+    for release_height in (0.03, -0.06):  # the expert's release, and one the table stops
+        world = World("grocery", 1000, render=False)
+        world.set_base_pose(*TABLE_STOP)
+        world.settle(0.2)
+        expert = Expert(world)
+        assert expert.pick("basket", BASKET_PICK)
+        table = world.layout.container("table")
+        pressed = []
+        expert.on_step = lambda action, label: pressed.append(world.position("basket")[2])
+        expert.place("basket", np.array(table.pos), BASKET_PUT, release_height)
+        world.settle(0.5)
+        ends[release_height] = (min(pressed), world.position("basket").copy(), world.in_container("basket", "table"))
+        world.close()
+    low, end, on_table = ends[-0.06]
+    assert low < table.pos[2] - 0.03  # held, it went into the table top
+    assert on_table and abs(end[2] - ends[0.03][1][2]) < 0.005  # and rests where the expert's put leaves it

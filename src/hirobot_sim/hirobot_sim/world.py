@@ -19,6 +19,10 @@ PHYSICS_SUBSTEPS = 10          # 0.002 s timestep
 GRIPPER_OPEN = 0.04            # finger opening (m) at gripper command 0
 GRASP_RADIUS = 0.045           # how close the grip site must be to an object's center to take it
 BASE_LIMITS = (0.5, 1.5)       # max |forward velocity| (m/s), max |turn rate| (rad/s)
+# A held object moves with the hand through anything, so a hand that presses it into a table leaves it
+# there: let go, it jams (the grocery basket pushed 4 cm into the checkout table, docs/experiments.md).
+# Contacts sink millimetres; deeper than this into the static world, a released object is raised out.
+JAMMED_M = 0.02
 ACTION_DIM = {"table_bussing": 7, "sandwich": 14, "grocery": 16}
 
 
@@ -267,6 +271,7 @@ class World:
             closing = self.gripper_cmd[k] > 0.5
             if self.held[k] is not None and not closing:
                 self.attached.pop(self.held[k], None)
+                self._raise_out_of_static(self.held[k])
                 self.held[k] = None
             elif self.held[k] is None and closing:
                 target = self._graspable(k)
@@ -279,6 +284,24 @@ class World:
                 if o.id not in self.attached and self.in_container(o.id, "basket") and \
                         np.linalg.norm(self.data.qvel[self.vadr[o.id]:self.vadr[o.id] + 3]) < 0.05:
                     self._attach(o.id, self.body["basket"])
+
+    def _static_penetration(self, name: str) -> float:
+        """How deep (m) a free body sinks into the static world (tables, shelf, floor) at its pose now."""
+        m, d = self.model, self.data
+        mujoco.mj_fwdPosition(m, d)
+        bodies = m.geom_bodyid[d.contact.geom[:d.ncon]]  # (contacts, 2)
+        mine = (bodies == self.body[name]).any(axis=1) & (m.body_weldid[bodies] == 0).any(axis=1)
+        return float(-d.contact.dist[:d.ncon][mine].min()) if mine.any() else 0.0
+
+    def _raise_out_of_static(self, name: str, step: float = 0.005, most: float = 0.15) -> None:
+        """Where the hand pressed an object into the static world, the object rests on it as the surface
+        would have stopped it: raised in ``step``s (at most ``most``) until it sinks at most JAMMED_M."""
+        adr = self.qadr[name]
+        for _ in range(int(most / step)):
+            if self._static_penetration(name) <= JAMMED_M:
+                break
+            self.data.qpos[adr + 2] += step
+        self.data.qvel[self.vadr[name]:self.vadr[name] + 6] = 0.0
 
     def _graspable(self, arm: int) -> str | None:
         grip = self.grip_position(arm)

@@ -113,6 +113,19 @@ def test_runner_refuses_nan_and_short_states(tmp_path):
     assert runner.chunk(odd, np.zeros(7), "pick up the cup")[0].shape == (10, 7)
 
 
+def test_what_a_runner_does_beside_its_policy_reads_back_from_a_results_row():
+    """Results rows record ``execution``'s fields only where used; read back, a row is the dict the
+    runner reports, so a resumed run compares like with like (closed_loop refuses a mismatch)."""
+    from hirobot_low.policy import execution, recorded_execution
+
+    arm, mobile = {"ready_state": [0.0] * 7}, {"ready_state": [0.0] * 17}
+    for meta, options in ((arm, {}), (arm, {"pick_retry_s": 0.0}), (mobile, {}), (mobile, {"base_hold": False}),
+                          (mobile, {"ready_pose": False}), ({}, {})):
+        done = execution(meta, **options)
+        assert recorded_execution({"domain": "any", **done}) == done, (meta, options)
+    assert recorded_execution({}) == execution({}) == {"ready_pose": False, "pick_retry_s": 0.0}
+
+
 def test_runner_continues_the_chunk_under_way_only_for_the_same_command():
     """The shipped policy on a real scene: a chunk made after 5 executed rows, under the same command,
     is guided by the rest of the last one; a new command, or no count of executed rows, starts fresh

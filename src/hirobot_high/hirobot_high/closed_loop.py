@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from hirobot_common.checkpoint import weights_digest
-from hirobot_low.policy import PICK_RETRY_SECONDS, LowLevelRunner, execution
+from hirobot_low.policy import PICK_RETRY_SECONDS, LowLevelRunner, execution, recorded_execution
 from hirobot_sim.expert import BASKET_PICK, BASKET_PUT, DRIVE_STOPS, SHELF_STOP, TABLE_STOP, base_at, pick_label, place_label
 from hirobot_sim.scene import DOMAINS, sample_layout
 from hirobot_sim.tasks import score_world
@@ -663,10 +663,7 @@ def main(argv=None) -> int:
         config = pathlib.Path(checkpoint_path(low_checkpoint(r["domain"], r["method"]))) / "config.json"
         this_low = {**execution(json.loads(config.read_text()).get("meta", {}), **_low_options()),
                     "gripper_feedback": _robot["gripper_feedback"]}
-        that_low = {"ready_pose": r.get("ready_pose", False), "pick_retry_s": r.get("pick_retry_s", 0.0),
-                    **({"base_hold": True} if r.get("base_hold") else {}),
-                    **({"ready_before_drives": True} if r.get("ready_before_drives") else {}),
-                    "gripper_feedback": r.get("gripper_feedback", False)}
+        that_low = {**recorded_execution(r), "gripper_feedback": r.get("gripper_feedback", False)}
         if that_low != this_low:
             ap.error(f"{out} holds {r['domain']} {r['method']} episodes run with the low level's {that_low}, not {this_low}: "
                      "give this run another --out")

@@ -61,6 +61,13 @@ def execution(meta: dict, ready_pose: bool = True, pick_retry_s: float = PICK_RE
             **({"ready_before_drives": True} if ready and mobile else {})}
 
 
+def recorded_execution(row: dict) -> dict:
+    """``execution``'s dict as a results row records it: a field the row lacks was off when it ran."""
+    return {"ready_pose": row.get("ready_pose", False), "pick_retry_s": row.get("pick_retry_s", 0.0),
+            **({"base_hold": True} if row.get("base_hold") else {}),
+            **({"ready_before_drives": True} if row.get("ready_before_drives") else {})}
+
+
 class LowLevelRunner:
     """``guide_time``: replanning under the same command starts each chunk from the rest of the previous
     one (README, low level: measured, fresh chunks every 0.1 s dither and task progress fell to 0.09),

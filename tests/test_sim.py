@@ -429,6 +429,8 @@ def test_a_held_basket_pressed_into_the_table_and_let_go_rests_on_it():
         world = World("grocery", 1000, render=False)
         world.set_base_pose(*TABLE_STOP)
         world.settle(0.2)
+        # riding on the base at the checkout stop, the basket is under the table top, clear of its legs
+        assert world._static_penetration("basket") == 0.0
         expert = Expert(world)
         assert expert.pick("basket", BASKET_PICK)
         table = world.layout.container("table")

@@ -357,7 +357,12 @@ def scene_xml(lay: Layout) -> str:
                  '<geom type="box" size="0.02 0.4 0.4" pos="0.14 0 0.4" rgba="0.6 0.45 0.3 1"/>'
                  '<geom type="box" size="0.12 0.02 0.15" pos="0 0.4 0.15" rgba="0.6 0.45 0.3 1"/>'
                  '<geom type="box" size="0.12 0.02 0.15" pos="0 -0.4 0.15" rgba="0.6 0.45 0.3 1"/></body>'
-                 '<body name="table_legs" pos="-0.95 0 0"><geom type="box" size="0.24 0.29 0.145" pos="0 0 0.145" rgba="0.75 0.65 0.5 1"/></body>')
+                 '<body name="table_legs" pos="-0.95 0 0">'
+                 # drawn as a block, standing on four legs: the basket rides 16 cm past the base's front,
+                 # under the table top at the checkout stop, where a solid block would jam it when let go
+                 '<geom type="box" size="0.24 0.29 0.145" pos="0 0 0.145" rgba="0.75 0.65 0.5 1" contype="0" conaffinity="0"/>'
+                 + "".join(f'<geom type="box" size="0.02 0.02 0.145" pos="{x} {y} 0.145" rgba="0 0 0 0"/>'
+                           for x in (-0.2, 0.2) for y in (-0.26, 0.26)) + '</body>')
     equalities = "".join(f'<joint joint1="{p}finger_r" joint2="{p}finger_l"/>' for p in lay.arms)
     return f"""<mujoco model="hirobot_{lay.domain}">
   <compiler angle="radian" autolimits="true"/>

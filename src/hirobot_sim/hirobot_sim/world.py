@@ -19,10 +19,11 @@ PHYSICS_SUBSTEPS = 10          # 0.002 s timestep
 GRIPPER_OPEN = 0.04            # finger opening (m) at gripper command 0
 GRASP_RADIUS = 0.045           # how close the grip site must be to an object's center to take it
 BASE_LIMITS = (0.5, 1.5)       # max |forward velocity| (m/s), max |turn rate| (rad/s)
-# A held object moves with the hand through anything, so a hand that presses it into a table leaves it
-# there: let go, it jams (the grocery basket pushed 4 cm into the checkout table, docs/experiments.md).
-# Contacts sink millimetres; deeper than this into the static world, a released object is raised out.
-JAMMED_M = 0.02
+# A held object moves with the hand through anything, so a hand that presses it down into a table leaves
+# it there: let go, it jams or falls through (the grocery basket pushed 4 cm into the checkout table,
+# docs/experiments.md). Resting contacts sink about a millimetre; a released object sunk deeper than this
+# into a surface below it (table, shelf, floor) is raised out onto it.
+JAMMED_M = 0.005
 ACTION_DIM = {"table_bussing": 7, "sandwich": 14, "grocery": 16}
 
 
@@ -286,11 +287,14 @@ class World:
                     self._attach(o.id, self.body["basket"])
 
     def _static_penetration(self, name: str) -> float:
-        """How deep (m) a free body sinks into the static world (tables, shelf, floor) at its pose now."""
+        """How deep (m) a free body sinks into the static world (tables, shelf, floor) at its pose now,
+        along a vertical contact normal: pressed down into a surface (a wall pressed sideways the
+        solver pushes back out by itself)."""
         m, d = self.model, self.data
         mujoco.mj_fwdPosition(m, d)
         bodies = m.geom_bodyid[d.contact.geom[:d.ncon]]  # (contacts, 2)
-        mine = (bodies == self.body[name]).any(axis=1) & (m.body_weldid[bodies] == 0).any(axis=1)
+        mine = (bodies == self.body[name]).any(axis=1) & (m.body_weldid[bodies] == 0).any(axis=1) \
+            & (np.abs(d.contact.frame[:d.ncon, 2]) > 0.7)
         return float(-d.contact.dist[:d.ncon][mine].min()) if mine.any() else 0.0
 
     def _raise_out_of_static(self, name: str, step: float = 0.005, most: float = 0.15) -> None:

@@ -108,7 +108,7 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
             steps_left -= 1
             if skill_done(world, step, start_z):
                 return True
-    return skill_done(world, step)  # a pick held at the end but not yet lifted took all the same
+    return step[1] == "pick" and step[2] in world.held  # held at the end but not yet lifted: it took all the same
 
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,

@@ -83,14 +83,6 @@ def test_samples_oversample_segment_starts_and_know_where_the_named_object_is(de
     assert drawn[seg["start"]] == 1 + cfg.segment_start_boost and drawn[seg["start"] + cfg.segment_start_steps] == 1
     assert len(data) == ep.num_steps + cfg.segment_start_boost * sum(
         min(cfg.segment_start_steps, s["end"] - s["start"]) for s in ep.segments)
-    # a skill boosted by its label's prefix: its every step, start boost kept on top
-    boosted = ChunkSamples([ep], FlowVLAConfig(**{**TINY, "skill_boost": {"pick up": 2}}), data.text_table)
-    extra = collections.Counter(k for _, k in boosted.index) - drawn
-    picks = [s for s in ep.segments if s["label"].startswith("pick up")]
-    assert picks and set(extra.values()) == {2}
-    assert sorted(extra) == sorted(k for s in picks for k in range(s["start"], s["end"]))
-    with pytest.raises(ValueError, match="skill_boost"):
-        FlowVLAConfig(**{**TINY, "skill_boost": {"pick up": -1}})
     # a pick's sample points at the object the label names, in the front camera
     layout = sample_layout("table_bussing", ep.seed)
     pick = next(s for s in ep.segments if s["label"].startswith("pick up"))

@@ -67,10 +67,6 @@ class FlowVLAConfig:
         continuing the current motion explains most of the chunk, and a policy that learns that
         shortcut never leaves home (BC's copycat problem; measured: 15-37 cm off at segment starts,
         3 cm mid-segment, without the boost).
-      skill_boost: {label prefix: N}: every control step of a segment whose skill label starts with a
-        key is drawn ``1 + N`` more times (the first matching key; on top of the start boost). Uniform
-        draws give each skill its share of the demos' time, and the drives and homes a policy already
-        does well take most of it (grocery: 57%, the item picks that gate the task 15%).
       text_dim, text_tokens: the command's sentence embedding (MiniLM: 384) becomes this many tokens.
     Inference
       num_steps: Euler integration steps of the flow from noise to actions (pi0: 10).
@@ -107,7 +103,6 @@ class FlowVLAConfig:
     wrist_keypoint_cameras: tuple = ()
     segment_start_boost: int = 3
     segment_start_steps: int = 25
-    skill_boost: dict = field(default_factory=dict)
     text_dim: int = 384
     text_tokens: int = 2
     dropout: float = 0.0
@@ -143,8 +138,6 @@ class FlowVLAConfig:
         if not 0.0 <= self.goal_teacher_forcing <= 1.0 or self.goal_noise_m < 0:
             raise ValueError(f"goal_teacher_forcing {self.goal_teacher_forcing} must be in [0, 1] and goal_noise_m "
                              f"{self.goal_noise_m} >= 0")
-        if any(not isinstance(n, int) or n < 0 for n in self.skill_boost.values()):
-            raise ValueError(f"skill_boost {self.skill_boost} must map label prefixes to whole numbers >= 0")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if not 0 < self.state_dim <= self.max_state_dim:

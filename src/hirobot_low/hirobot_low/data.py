@@ -113,12 +113,10 @@ class ChunkSamples(torch.utils.data.Dataset):
                 frame_states = ep.state[np.minimum(np.arange(len(self.images[-1])) * IMAGE_EVERY, ep.num_steps - 1)]
                 self.wrist_poses.append([kinematics.camera_poses(frame_states, c) for c in cfg.wrist_keypoint_cameras])
             self.index += [(e, k) for k in range(ep.num_steps)]
-            for seg in ep.segments:  # see FlowVLAConfig.segment_start_boost, skill_boost
+            for seg in ep.segments:  # see FlowVLAConfig.segment_start_boost
                 start = seg["start"]
                 early = range(start, min(seg["end"], start + cfg.segment_start_steps))
                 self.index += [(e, k) for k in early] * cfg.segment_start_boost
-                boost = next((n for prefix, n in cfg.skill_boost.items() if seg["label"].startswith(prefix)), 0)
-                self.index += [(e, k) for k in range(start, seg["end"])] * boost
         texts = {lab for labels in self.labels for lab in labels} | {t for segs in self.words for *_, ts in segs for t in ts}
         self.text_table = text_table(sorted(texts)) if callable(text_table) else text_table
 

@@ -373,6 +373,29 @@ def test_a_pick_is_over_once_its_object_is_held_and_lifted_as_its_demo_segment_e
     assert not lifted[: first_held + 5].any() and lifted[-1]  # done a lift (>= 0.1 s) after the grasp, in the demo
 
 
+def test_a_drive_is_over_once_its_base_is_settled_at_its_stop_as_its_demo_segment_ends():
+    """The oracle hands over where a drive's demos end it, the base settled on its stop: at the first
+    instant inside the stop's tolerance the expert's base is still turning, up to 0.1 rad off, and every
+    pick at the shelf then started from a heading no pick's demo starts from."""
+    from hirobot_low.evaluate import DRIVE_DONE_RAD, skill_done
+    from hirobot_sim.expert import SHELF_STOP, STOP_TOLERANCE_RAD, Expert, base_at
+    from hirobot_sim.world import World
+
+    world = World("grocery", 1000, render=False)
+    world.set_base_pose(0.3, 0.35, 1.2)  # off to one side, facing away: the drive turns as it arrives
+    step = ("go to the shelf", "drive", SHELF_STOP)
+    seen = []  # per control step: (inside the stop's tolerance, done, the heading's error)
+    expert = Expert(world, on_step=lambda action, label: seen.append(
+        (base_at(world, SHELF_STOP), skill_done(world, step), abs(world.base_pose()[2] - SHELF_STOP[2]))))
+    expert.drive_to(SHELF_STOP[:2], SHELF_STOP[2], step[0])
+    world.close()
+    inside, done, yaw_error = (np.array(column) for column in zip(*seen))
+    first_inside, first_done = int(np.argmax(inside)), int(np.argmax(done))
+    assert inside.any() and done[-1] and not done[:first_inside].any()
+    assert yaw_error[first_inside] > DRIVE_DONE_RAD and first_done > first_inside  # still turning there
+    assert yaw_error[first_done:].max() < DRIVE_DONE_RAD < STOP_TOLERANCE_RAD
+
+
 def test_the_target_head_reads_at_the_ready_pose_where_each_named_object_lies():
     """The shipped bussing policy's target head, read at the ready pose on held-out layouts, puts most
     pick commands' object nearer it than any other object of the layout (it follows the words, not one
@@ -476,9 +499,10 @@ def test_evaluation_runs_in_workers_and_resumes(tmp_path, capsys):
 
 
 def test_a_grocery_evaluation_records_the_drive_limit_the_base_hold_and_the_drives_start(tmp_path, capsys):
-    """A domain with drives records the drive's time limit, the base hold and the drives' start from the
-    ready pose with its results, so a file run under the old 8 s limit, without the hold, or with drives
-    started wherever the arm was, is not resumed into a new run's numbers."""
+    """A domain with drives records the drive's time limit and where it ends, the base hold and the drives'
+    start from the ready pose with its results, so a file run under the old 8 s limit, with drives ended
+    at the stop's tolerance, without the hold, or with drives started wherever the arm was, is not
+    resumed into a new run's numbers."""
     from hirobot_low import evaluate
 
     out = tmp_path / "eval.json"
@@ -487,7 +511,8 @@ def test_a_grocery_evaluation_records_the_drive_limit_the_base_hold_and_the_driv
     done = json.loads(out.read_text())
     assert done["run"]["drive_limit_s"] == evaluate.TIME_LIMIT["drive"] and done["run"]["base_hold"] is True
     assert done["run"]["ready_before_drives"] is True
-    for field in ("drive_limit_s", "ready_before_drives"):
+    assert done["run"]["drive_done"] == [evaluate.DRIVE_DONE_M, evaluate.DRIVE_DONE_RAD]
+    for field in ("drive_limit_s", "drive_done", "ready_before_drives"):
         older = dict(done, run={k: v for k, v in done["run"].items() if k != field})
         out.write_text(json.dumps(older))
         assert evaluate.main(common + ["--out", str(out)]) == 2

@@ -49,12 +49,17 @@ PICK_ATTEMPTS = 2
 # switching at the grasp's first instant handed the next command a half-closed gripper on an object
 # still down, a state no put's demo starts from (docs/experiments.md)
 PICK_LIFT_M = 0.03
+# A drive is over once its base stands at its stop as the expert's drives end (it stops within 1 cm and
+# 0.01 rad; the demos' segments end within 2 cm): handing over at the first instant inside the stop's
+# tolerance (base_at: 5 cm, 0.1 rad) started every pick at the shelf from a base turned ~0.1 rad, a state
+# no pick's demo starts from (docs/experiments.md). One inside the tolerance when its time runs out counts.
+DRIVE_DONE_M, DRIVE_DONE_RAD = 0.025, 0.02
 
 
 def skill_done(world: World, step: tuple, start_z: float | None = None) -> bool:
     """Whether a skill's goal holds: a pick's object held (and, given its height at the skill's start
     ``start_z``, lifted PICK_LIFT_M above it), a place's object let go in its destination, a drive's
-    base at its stop; home never (it runs its time)."""
+    base settled at its stop (DRIVE_DONE_M, DRIVE_DONE_RAD); home never (it runs its time)."""
     kind = step[1]
     if kind == "pick":
         return step[2] in world.held and (start_z is None or world.position(step[2])[2] >= start_z + PICK_LIFT_M)
@@ -62,7 +67,7 @@ def skill_done(world: World, step: tuple, start_z: float | None = None) -> bool:
         obj, dest = step[2], step[3]
         return obj not in world.held and (world.in_container(obj, dest) if obj != "basket" else world.in_container("basket", dest))
     if kind == "drive":
-        return base_at(world, step[2])
+        return base_at(world, step[2], DRIVE_DONE_M, DRIVE_DONE_RAD)
     return False  # home: runs its time
 
 
@@ -108,7 +113,8 @@ def _execute(runner: LowLevelRunner, world: World, step: tuple, time_scale: floa
             steps_left -= 1
             if skill_done(world, step, start_z):
                 return True
-    return step[1] == "pick" and step[2] in world.held  # held at the end but not yet lifted: it took all the same
+    # held but not yet lifted, or at the stop but not yet settled on it, at the end: it took all the same
+    return step[1] == "pick" and step[2] in world.held or step[1] == "drive" and base_at(world, step[2])
 
 
 def run_episode(runner: LowLevelRunner, domain: str, seed: int, task: str | None = None,
@@ -303,8 +309,9 @@ def main(argv=None) -> int:
     if ready:  # recorded only where used: files from before it resume
         run["ready_pose"] = True
     run["pick_lift_m"] = PICK_LIFT_M  # picks ended at the grasp before: those files are another protocol
-    if sample_layout(args.domain, args.first_seed).mobile:  # a domain with drives: the limit they had
+    if sample_layout(args.domain, args.first_seed).mobile:  # a domain with drives: the limit they had, where they end
         run["drive_limit_s"] = TIME_LIMIT["drive"]
+        run["drive_done"] = [DRIVE_DONE_M, DRIVE_DONE_RAD]
     for recorded in ("base_hold", "ready_before_drives"):  # only where used: files from before them resume
         if probe.execution.get(recorded):
             run[recorded] = True

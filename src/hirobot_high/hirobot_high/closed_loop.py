@@ -192,9 +192,10 @@ def done_from_world(world: World, reached: set | None = None) -> list[str]:
             done += [pick_label(layout, o.id), place_label(layout, o.id, dest, first_bread)]
             first_bread = first_bread and o.kind != "bread"
     if layout.domain == "grocery":
-        # a drive is done where the low level's evaluation says so (base_at its stop), not halfway there
-        # (x > 0.5 had the oracle ask for the first pick ~0.2 m short of the shelf); the shelf stays
-        # visited once something is in the basket or held
+        # a drive is done at its stop's tolerance (base_at), not halfway there (x > 0.5 had the oracle ask
+        # for the first pick ~0.2 m short of the shelf); the low level's own evaluation now waits for
+        # the base to settle there (evaluate.DRIVE_DONE_M): not yet measured in the closed loop. The
+        # shelf stays visited once something is in the basket or held
         at = {"shelf": base_at(world, SHELF_STOP), "table": base_at(world, TABLE_STOP)}
         if reached is not None:
             reached.update(stop for stop, here in at.items() if here)

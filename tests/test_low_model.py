@@ -209,6 +209,18 @@ def test_sentence_encoder_loads_shipped_weights_and_knows_paraphrases():
     assert abs(sim[3, 4].item() - 0.755) < 0.03     # the published all-MiniLM-L6-v2 similarity of this pair
 
 
+def test_loading_the_sentence_encoder_leaves_the_callers_random_stream_where_it_was():
+    """Built lazily at an evaluation's first command, after the episode seeded the flow's noise: its
+    layers' throwaway init must not shift that noise (a first episode then differed from its rerun)."""
+    from hirobot_low.text_encoder import SentenceEncoder
+
+    torch.manual_seed(7)
+    expected = torch.randn(4)
+    torch.manual_seed(7)
+    SentenceEncoder()
+    assert torch.equal(torch.randn(4), expected)
+
+
 def test_a_heading_enters_the_state_as_cos_sin_so_a_full_turn_changes_nothing():
     mobile = dict(SMALL, action_dim=16, state_dim=17, cameras=("base", "left_wrist", "right_wrist"))
     noise = torch.randn(3, SMALL["horizon"], 16)

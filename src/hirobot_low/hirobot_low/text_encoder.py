@@ -55,12 +55,15 @@ class SentenceEncoder(nn.Module):
         self.tokenizer = Tokenizer.from_file(str(root / "tokenizer.json"))
         self.tokenizer.enable_truncation(max_tokens)
         self.tokenizer.no_padding()  # the shipped tokenizer pads to 128; we pad per batch below
-        self.word = nn.Embedding(cfg["vocab_size"], d)
-        self.position = nn.Embedding(cfg["max_position_embeddings"], d)
-        self.token_type = nn.Embedding(cfg["type_vocab_size"], d)
-        self.norm = nn.LayerNorm(d, eps=eps)
-        self.layers = nn.ModuleList(_Layer(d, cfg["num_attention_heads"], cfg["intermediate_size"], eps)
-                                    for _ in range(cfg["num_hidden_layers"]))
+        # the layers' random init, overwritten by the load, must not move the caller's random stream: built
+        # lazily inside an evaluation's first episode, it gave that episode other flow noise than a rerun's
+        with torch.random.fork_rng(devices=[]):
+            self.word = nn.Embedding(cfg["vocab_size"], d)
+            self.position = nn.Embedding(cfg["max_position_embeddings"], d)
+            self.token_type = nn.Embedding(cfg["type_vocab_size"], d)
+            self.norm = nn.LayerNorm(d, eps=eps)
+            self.layers = nn.ModuleList(_Layer(d, cfg["num_attention_heads"], cfg["intermediate_size"], eps)
+                                        for _ in range(cfg["num_hidden_layers"]))
         self._load(load_file(str(root / "model.safetensors")))
         self.dim = d
         self.eval().requires_grad_(False)

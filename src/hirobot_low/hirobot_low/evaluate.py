@@ -51,8 +51,9 @@ PICK_ATTEMPTS = 2
 PICK_LIFT_M = 0.03
 # A drive is over once its base stands at its stop as the expert's drives end (it stops within 1 cm and
 # 0.01 rad; the demos' segments end within 2 cm): handing over at the first instant inside the stop's
-# tolerance (base_at: 5 cm, 0.1 rad) started every pick at the shelf from a base turned ~0.1 rad, a state
-# no pick's demo starts from (docs/experiments.md). One inside the tolerance when its time runs out counts.
+# tolerance (base_at: 5 cm, 0.1 rad) started every pick at the shelf from a base 5 cm short of it and still
+# turning, a state no pick's demo starts from (docs/experiments.md). One inside the tolerance when its time
+# runs out counts.
 DRIVE_DONE_M, DRIVE_DONE_RAD = 0.025, 0.02
 
 
